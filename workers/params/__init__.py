@@ -1,0 +1,1 @@
+"""Typed parameters of every algorithm (torch-free: the API publishes these schemas)."""
