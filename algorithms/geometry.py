@@ -43,7 +43,9 @@ class VolumeGrid:
             )
         for n in self.shape:
             if int(n) != n or n < 1:
-                raise ValueError(f"volume shape entries must be positive integers, got {self.shape}")
+                raise ValueError(
+                    f"volume shape entries must be positive integers, got {self.shape}"
+                )
         for v in self.voxel_size:
             _positive("voxel_size", v)
         object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
@@ -79,7 +81,9 @@ class VolumeGrid:
         if len(shape) != self.ndim:
             raise ValueError(f"shape {shape} has a different number of axes than {self.shape}")
         extent = [n * v for n, v in zip(self.shape, self.voxel_size, strict=True)]
-        return VolumeGrid(shape=tuple(shape), voxel_size=tuple(e / n for e, n in zip(extent, shape, strict=True)))
+        return VolumeGrid(
+            shape=tuple(shape), voxel_size=tuple(e / n for e, n in zip(extent, shape, strict=True))
+        )
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -6,7 +6,7 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
 
@@ -24,7 +24,9 @@ class AngleRange(BaseModel):
     endpoint: bool = False
 
     def degrees(self) -> list[float]:
-        return [float(a) for a in np.linspace(self.start, self.stop, self.count, endpoint=self.endpoint)]
+        return [
+            float(a) for a in np.linspace(self.start, self.stop, self.count, endpoint=self.endpoint)
+        ]
 
 
 class Detector2D(BaseModel):
@@ -54,7 +56,9 @@ class VolumeSpec(BaseModel):
         vs = self.voxel_size
         sizes = [float(v) for v in vs] if isinstance(vs, list) else [float(vs)] * len(self.shape)
         if len(sizes) != len(self.shape):
-            raise ValueError(f"volume.voxel_size has {len(sizes)} entries, shape has {len(self.shape)}")
+            raise ValueError(
+                f"volume.voxel_size has {len(sizes)} entries, shape has {len(self.shape)}"
+            )
         return VolumeGrid(shape=tuple(self.shape), voxel_size=tuple(sizes))
 
 
@@ -137,7 +141,12 @@ class GeometrySpec(BaseModel):
             offset = float(self.center_offset) if center_offset is None else float(center_offset)
         vol = self.volume.grid() if self.volume is not None else self._default_volume()
         angles = tuple(math.radians(a) for a in self.angle_list_deg())
-        common: dict[str, Any] = {"angles": angles, "volume": vol, "center_offset": offset, "units": self.units}
+        common: dict[str, Any] = {
+            "angles": angles,
+            "volume": vol,
+            "center_offset": offset,
+            "units": self.units,
+        }
         if isinstance(self.detector, Detector3D):
             d3 = self.detector
             spacing = d3.spacing_pair()
@@ -182,7 +191,10 @@ def geometry_to_json(geometry: Geometry) -> dict[str, Any]:
         "type": geometry.type,
         "angles_deg": [math.degrees(a) for a in geometry.angles],
         "center_offset": geometry.center_offset,
-        "volume": {"shape": list(geometry.volume.shape), "voxel_size": list(geometry.volume.voxel_size)},
+        "volume": {
+            "shape": list(geometry.volume.shape),
+            "voxel_size": list(geometry.volume.voxel_size),
+        },
         "units": geometry.units,
     }
     if isinstance(geometry, Parallel3D | Cone3D):
