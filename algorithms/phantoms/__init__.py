@@ -1,0 +1,1 @@
+"""Seeded synthetic objects with known truth, and exact line integrals where they exist."""

@@ -1,0 +1,1 @@
+"""Benchmarks: one command each, tables side by side with reference libraries, results to JSON."""
