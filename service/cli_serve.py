@@ -1,0 +1,212 @@
+"""``tomoseg serve``, ``tomoseg worker`` and ``tomoseg submit``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def _settings(args: argparse.Namespace) -> Any:
+    from workers.settings import Settings
+
+    overrides: dict[str, Any] = {}
+    for key in ("host", "port", "data_dir", "broker_url", "database_url", "local_workers"):
+        value = getattr(args, key, None)
+        if value is not None:
+            overrides[key] = value
+    return Settings(**overrides)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.main import create_app
+
+    try:
+        settings = _settings(args)
+        app = create_app(settings)
+    except ValueError as exc:
+        print(f"tomoseg serve: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    mode = (
+        f"Celery via {settings.broker_url}"
+        if settings.broker_url
+        else f"embedded executor ({settings.local_workers} process)"
+    )
+    print(
+        f"tomoseg serve on http://{settings.host}:{settings.port} ({mode}), data in {settings.data_dir.resolve()}",
+        flush=True,
+    )
+    uvicorn.run(
+        app,
+        host=settings.host,
+        port=settings.port,
+        log_level=args.log_level,
+        access_log=args.log_level == "debug",
+    )
+    return EXIT_OK
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    from workers.celery_app import make_celery
+
+    try:
+        settings = _settings(args)
+        app = make_celery(settings)
+    except ValueError as exc:
+        print(f"tomoseg worker: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    argv = [
+        "worker",
+        "-Q",
+        args.queues,
+        "--concurrency",
+        str(args.concurrency),
+        "--loglevel",
+        args.log_level.upper(),
+        "--pool",
+        args.pool,
+    ]
+    if args.name:
+        argv += ["-n", args.name]
+    app.worker_main(argv)
+    return EXIT_OK
+
+
+def _parse_param(text: str) -> tuple[str, Any]:
+    key, sep, raw = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"--param needs key=value, got {text!r}")
+    try:
+        return key, json.loads(raw)
+    except json.JSONDecodeError:
+        return key, raw
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from service.client import ApiError, Client
+
+    try:
+        params = dict(_parse_param(p) for p in args.param or [])
+        geometry = json.loads(Path(args.geometry).read_text()) if args.geometry else None
+    except (ValueError, OSError) as exc:
+        print(f"tomoseg submit: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    api_key = args.api_key or os.environ.get("TOMOSEG_API_KEY")
+    with Client(args.server, api_key=api_key) as client:
+        try:
+            if args.dataset:
+                dataset = client.dataset(args.dataset)
+            elif args.resumable:
+                dataset = client.upload_resumable(args.file, geometry=geometry)
+            else:
+                dataset = client.upload(args.file, geometry=geometry)
+            job = client.submit(dataset["id"], args.algorithm, params)
+            print(f"job {job['id']} {job['state']} (dataset {dataset['id']})", flush=True)
+            if not args.wait:
+                return EXIT_OK
+            job = _wait_with_bar(client, job["id"])
+        except ApiError as exc:
+            print(f"tomoseg submit: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT if 400 <= exc.status < 500 else EXIT_FAILURE
+        except KeyboardInterrupt:
+            return EXIT_FAILURE
+        if job["state"] != "succeeded":
+            print(
+                f"job {job['id']} {job['state']}: {(job.get('error') or {}).get('message', '')}",
+                file=sys.stderr,
+            )
+            return EXIT_FAILURE
+        base = args.server.rstrip("/")
+        for art in client.artifacts(job["id"]):
+            print(f"{art['name']}\t{art['size']}\t{base}{art['href']}")
+            if args.output:
+                Path(args.output).mkdir(parents=True, exist_ok=True)
+                client.download(job["id"], art["name"], Path(args.output) / art["name"])
+        if args.output:
+            print(f"artifacts saved in {Path(args.output).resolve()}")
+    return EXIT_OK
+
+
+def _wait_with_bar(client: Any, job_id: str) -> dict[str, Any]:
+    from tqdm import tqdm
+
+    with tqdm(total=100, unit="%", desc=job_id, file=sys.stderr, leave=True) as bar:
+
+        def update(job: dict[str, Any]) -> None:
+            progress = job.get("progress") or {}
+            done = int(round(100 * float(progress.get("fraction") or 0.0)))
+            bar.set_postfix_str(f"{job['state']} {progress.get('stage', '')}")
+            bar.update(max(0, done - bar.n))
+
+        return client.wait(job_id, on_progress=update)
+
+
+def register(subparsers: Any) -> None:
+    serve = subparsers.add_parser(
+        "serve", help="run the API with the embedded executor (or --broker for Celery)"
+    )
+    serve.add_argument("--host", default=None, help="bind address (default 127.0.0.1)")
+    serve.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    serve.add_argument(
+        "--data-dir",
+        dest="data_dir",
+        type=Path,
+        default=None,
+        help="state and files (default ./data or $TOMOSEG_DATA_DIR)",
+    )
+    serve.add_argument(
+        "--broker", dest="broker_url", default=None, help="redis://... to use Celery workers"
+    )
+    serve.add_argument(
+        "--database",
+        dest="database_url",
+        default=None,
+        help="SQLAlchemy URL (default SQLite in the data dir)",
+    )
+    serve.add_argument(
+        "--workers", dest="local_workers", type=int, default=None, help="local worker processes"
+    )
+    serve.add_argument("--log-level", default="info")
+    serve.set_defaults(func=cmd_serve)
+
+    worker = subparsers.add_parser("worker", help="run a Celery worker (queues cpu, gpu)")
+    worker.add_argument(
+        "--broker",
+        dest="broker_url",
+        default=None,
+        help="redis://... (default $TOMOSEG_BROKER_URL)",
+    )
+    worker.add_argument("--data-dir", dest="data_dir", type=Path, default=None)
+    worker.add_argument("--database", dest="database_url", default=None)
+    worker.add_argument("--queues", default="cpu,gpu")
+    worker.add_argument("--concurrency", type=int, default=1)
+    worker.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    worker.add_argument("--name", default=None, help="node name, e.g. cpu1@%%h")
+    worker.add_argument("--log-level", default="info")
+    worker.set_defaults(func=cmd_worker)
+
+    submit = subparsers.add_parser(
+        "submit", help="upload FILE, run an algorithm on the service, fetch the results"
+    )
+    submit.add_argument("file", nargs="?", help="dataset file (.h5 / .npy)")
+    submit.add_argument("--algorithm", required=True)
+    submit.add_argument(
+        "--server", default=os.environ.get("TOMOSEG_SERVER", "http://127.0.0.1:8000")
+    )
+    submit.add_argument("--param", action="append", metavar="KEY=VALUE")
+    submit.add_argument("--geometry", help="geometry JSON file")
+    submit.add_argument("--dataset", help="use an uploaded dataset id instead of FILE")
+    submit.add_argument("--resumable", action="store_true", help="upload with tus (resumable)")
+    submit.add_argument("--wait", action="store_true", help="wait with a progress bar")
+    submit.add_argument(
+        "-o", "--output", help="download the artifacts into this folder (with --wait)"
+    )
+    submit.add_argument("--api-key", default=None, help="or $TOMOSEG_API_KEY")
+    submit.set_defaults(func=cmd_submit)

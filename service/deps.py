@@ -1,0 +1,28 @@
+"""Shared dependencies: the store, the storage and the executor of the running app."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from workers.executors import Executor
+from workers.storage import Storage
+from workers.store import Store
+
+
+def get_store(request: Request) -> Store:
+    return request.app.state.store
+
+
+def get_storage(request: Request) -> Storage:
+    return request.app.state.storage
+
+
+def get_executor(request: Request) -> Executor:
+    return request.app.state.executor
+
+
+StoreDep = Annotated[Store, Depends(get_store)]
+StorageDep = Annotated[Storage, Depends(get_storage)]
+ExecutorDep = Annotated[Executor, Depends(get_executor)]

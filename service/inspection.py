@@ -1,0 +1,199 @@
+"""Dataset validation at upload/registration (torch-free): format, shape, dtype, finiteness, geometry.
+
+Uses the data team's ``algorithms.io.datasets.inspect_dataset`` when it exists and stays torch-free;
+this module's own reader is the fallback and also enforces the service's size limits.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+NPY_SIGNATURE = b"\x93NUMPY"
+FINITE_CHUNK_ELEMENTS = 16 * 1024 * 1024
+
+
+class InvalidDataset(ValueError):
+    """The file is not a usable dataset; ``status`` is the HTTP status the API answers with."""
+
+    def __init__(self, message: str, status: int = 422) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+def sniff_format(path: Path) -> str:
+    """``hdf5`` or ``npy`` from the file's magic bytes (HDF5 may sit behind a user block)."""
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+        if head.startswith(NPY_SIGNATURE[:6]):
+            return "npy"
+        offset = 512
+        while head != HDF5_SIGNATURE:
+            fh.seek(offset)
+            head = fh.read(8)
+            if len(head) < 8 or offset > 1 << 20:
+                break
+            offset *= 2
+    if head == HDF5_SIGNATURE:
+        return "hdf5"
+    raise InvalidDataset("not an HDF5 (Data Exchange / NXtomo) or .npy file", status=415)
+
+
+def _find_hdf5_data(fh: Any) -> tuple[str, Any, list[float] | None]:
+    """The projection dataset: Data Exchange first, then any NXtomo entry."""
+    if "exchange/data" in fh:
+        theta = fh["exchange/theta"][()].tolist() if "exchange/theta" in fh else None
+        fmt = "dx-spectral" if "exchange/energy_kev" in fh else "data-exchange"
+        return fmt, fh["exchange/data"], theta
+    found: list[tuple[str, Any, list[float] | None]] = []
+
+    def visit(name: str, obj: Any) -> None:
+        if found:
+            return
+        cls = obj.attrs.get("NX_class", b"")
+        cls = cls.decode() if isinstance(cls, bytes) else str(cls)
+        definition = obj.get("definition") if hasattr(obj, "get") else None
+        defn = definition[()] if definition is not None and hasattr(definition, "shape") else b""
+        defn = defn.decode() if isinstance(defn, bytes) else str(defn)
+        if cls == "NXentry" and defn == "NXtomo":
+            data = obj.get("data/data") or obj.get("instrument/detector/data")
+            if data is not None:
+                angles = obj.get("sample/rotation_angle") or obj.get("data/rotation_angle")
+                theta = angles[()].tolist() if angles is not None else None
+                found.append(("nxtomo", data, theta))
+
+    fh.visititems(visit)
+    if found:
+        return found[0]
+    raise InvalidDataset("no projection data: expected /exchange/data or an NXtomo entry")
+
+
+def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -> None:
+    elements = 1
+    for n in shape:
+        elements *= int(n)
+    if any(n > max_dimension for n in shape) or elements > max_elements:
+        raise InvalidDataset(
+            f"data shape {list(shape)} exceeds the limits (each axis <= {max_dimension}, "
+            f"<= {max_elements} elements)"
+        )
+    if elements == 0:
+        raise InvalidDataset(f"data shape {list(shape)} is empty")
+
+
+def _check_finite(data: Any) -> None:
+    import numpy as np
+
+    if data.ndim == 0:
+        raise InvalidDataset("data is a scalar, expected (angles, rows, cols)")
+    step = max(1, FINITE_CHUNK_ELEMENTS // max(1, int(np.prod(data.shape[1:]))))
+    for lo in range(0, data.shape[0], step):
+        block = np.asarray(data[lo : lo + step])
+        if block.dtype.kind == "f" and not np.isfinite(block).all():
+            raise InvalidDataset(
+                f"data contains NaN or Inf (in projections {lo}..{lo + len(block) - 1})"
+            )
+
+
+def _expected_shape(geometry: dict[str, Any]) -> tuple[int, ...]:
+    from algorithms.geometry_schema import parse_geometry
+
+    try:
+        return parse_geometry(geometry).data_shape
+    except ValueError as exc:  # pydantic's ValidationError is a ValueError
+        raise InvalidDataset(f"invalid geometry: {exc}") from exc
+
+
+def inspect_file(
+    path: Path,
+    geometry: dict[str, Any] | None = None,
+    *,
+    max_elements: int = 2 * 1024**3,
+    max_dimension: int = 65_536,
+) -> dict[str, Any]:
+    """Validate ``path`` and describe it: ``format``, ``shape``, ``dtype``, ``geometry``.
+
+    Raises InvalidDataset (422, or 415 for a file that is neither HDF5 nor .npy).
+    """
+    import numpy as np
+
+    fmt = sniff_format(path)
+    theta: list[float] | None = None
+    if fmt == "npy":
+        try:
+            data = np.load(path, mmap_mode="r", allow_pickle=False)
+        except ValueError as exc:
+            raise InvalidDataset(f"unreadable .npy file: {exc}") from exc
+        _check_dims(data.shape, max_elements, max_dimension)
+        shape, dtype = tuple(int(n) for n in data.shape), str(data.dtype)
+        if data.dtype.kind not in "fiu":
+            raise InvalidDataset(f"dtype {data.dtype} is not numeric")
+        _check_finite(data)
+        file_geometry = None
+    else:
+        import h5py
+
+        try:
+            fh = h5py.File(path, "r")
+        except OSError as exc:
+            raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+        with fh:
+            try:
+                fmt, dset, theta = _find_hdf5_data(fh)
+                _check_dims(dset.shape, max_elements, max_dimension)
+                shape, dtype = tuple(int(n) for n in dset.shape), str(dset.dtype)
+                if dset.dtype.kind not in "fiu":
+                    raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
+                _check_finite(dset)
+                file_geometry = None
+                if "tomoseg/geometry" in fh:
+                    raw = fh["tomoseg/geometry"][()]
+                    file_geometry = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+            except (OSError, KeyError, RuntimeError) as exc:
+                raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+    geometry = geometry or file_geometry
+    if geometry is None and theta is not None and len(shape) == 3:
+        geometry = _default_geometry(shape, theta)
+    if geometry is not None:
+        expected = _expected_shape(geometry)
+        if not _shape_agrees(shape, expected, fmt):
+            raise InvalidDataset(
+                f"the geometry expects data of shape {list(expected)} but the file holds {list(shape)}"
+            )
+    elif fmt == "npy":
+        raise InvalidDataset("a .npy sinogram needs a geometry (form field or JSON 'geometry')")
+    return {"format": fmt, "shape": list(shape), "dtype": dtype, "geometry": geometry}
+
+
+def _shape_agrees(shape: tuple[int, ...], expected: tuple[int, ...], fmt: str) -> bool:
+    if fmt == "dx-spectral":
+        shape = shape[1:]  # (bins, angles, rows, cols)
+    if shape == expected:
+        return True
+    # 2D data stored as Data Exchange has rows == 1: (angles, 1, det) matches (angles, det).
+    return (
+        len(shape) == 3
+        and len(expected) == 2
+        and shape[1] == 1
+        and (shape[0], shape[2]) == expected
+    )
+
+
+def _default_geometry(shape: tuple[int, ...], theta: list[float]) -> dict[str, Any]:
+    """The contract's default: parallel2d / parallel3d with the file's angles, unit spacing."""
+    _, rows, cols = shape[-3:]
+    if rows == 1:
+        return {
+            "version": 1,
+            "type": "parallel2d",
+            "angles_deg": theta,
+            "detector": {"count": cols, "spacing": 1.0},
+        }
+    return {
+        "version": 1,
+        "type": "parallel3d",
+        "angles_deg": theta,
+        "detector": {"rows": rows, "cols": cols, "spacing": [1.0, 1.0]},
+    }

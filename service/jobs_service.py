@@ -1,0 +1,190 @@
+"""Job submission: validate against the catalogue and the limits, record, split into slabs, enqueue."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import ValidationError
+from sqlalchemy.exc import IntegrityError
+
+from service.auth import Principal
+from service.errors import Problem, validation_errors
+from service.schemas import ArtifactLink, JobCreate, JobPublic, Progress
+from workers.executors import Executor
+from workers.registry import find
+from workers.settings import Settings
+from workers.slabs import split_rows
+from workers.storage import Storage
+from workers.store import JobRow, Store, as_utc, new_id
+
+
+def job_public(row: JobRow, storage: Storage) -> JobPublic:
+    links = []
+    if row.state == "succeeded":
+        for art in storage.artifacts(row.id):
+            links.append(
+                ArtifactLink(name=art["name"], href=f"/v1/jobs/{row.id}/artifacts/{art['name']}")
+            )
+    return JobPublic(
+        id=row.id,
+        state=row.state,  # type: ignore[arg-type]
+        progress=Progress.model_validate(row.progress or {}),
+        created=as_utc(row.created) or row.created,
+        started=as_utc(row.started),
+        finished=as_utc(row.finished),
+        algorithm=row.algorithm,
+        algorithm_version=row.algorithm_version,
+        params=row.params,
+        dataset_id=row.dataset_id,
+        queue=row.queue,
+        attempts=row.attempts,
+        artifacts=links,
+        error=row.error,
+        summary=row.summary,
+        slabs=row.slabs_total,
+        expires=as_utc(row.expires),
+    )
+
+
+def _iteration_limits(params: dict[str, Any], limit: int) -> None:
+    for key, value in params.items():
+        if "iterations" in key and isinstance(value, int) and value > limit:
+            raise Problem(
+                422,
+                f"params.{key}: {value} exceeds the limit of {limit} iterations",
+                errors=[{"field": f"params.{key}", "message": f"at most {limit}"}],
+            )
+
+
+def submit_job(
+    body: JobCreate,
+    *,
+    principal: Principal,
+    idempotency_key: str | None,
+    settings: Settings,
+    store: Store,
+    executor: Executor,
+) -> tuple[JobRow, bool]:
+    """Create and enqueue a job; returns (job, created) where created is False for a replay."""
+    if idempotency_key:
+        existing = store.find_idempotent(principal.name, idempotency_key)
+        if existing is not None:
+            return existing, False
+    entry = find(body.algorithm, settings.diagnostics or None)
+    if entry is None:
+        raise Problem(
+            422,
+            f"unknown algorithm {body.algorithm!r}",
+            errors=[{"field": "algorithm", "message": "unknown algorithm"}],
+        )
+    try:
+        params = entry.params.model_validate(body.params)
+    except ValidationError as exc:
+        errors = validation_errors(list(exc.errors()), prefix="params.")
+        raise Problem(
+            422, "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5]), errors=errors
+        ) from exc
+    params_json = params.model_dump(mode="json")
+    _iteration_limits(params_json, settings.max_iterations)
+    dataset = store.get_dataset(body.dataset_id)
+    if dataset is None or (not principal.is_admin and dataset.owner != principal.name):
+        raise Problem(
+            422,
+            f"no dataset {body.dataset_id!r}",
+            errors=[{"field": "dataset_id", "message": "not found"}],
+        )
+    is_spectral = dataset.format == "dx-spectral"
+    if (entry.input_kind == "spectral") != is_spectral:
+        raise Problem(
+            422,
+            f"{entry.name} needs {entry.input_kind} data; dataset {dataset.id} is {dataset.format}",
+            errors=[{"field": "dataset_id", "message": "wrong kind of data"}],
+        )
+    geometry = body.geometry
+    if geometry is not None:
+        from service.datasets_service import parse_geometry_field
+        from service.inspection import InvalidDataset, _expected_shape, _shape_agrees
+
+        parse_geometry_field(geometry)
+        try:
+            expected = _expected_shape(geometry)
+        except InvalidDataset as exc:
+            raise Problem(422, str(exc)) from exc
+        if not _shape_agrees(tuple(dataset.shape["shape"]), expected, dataset.format):
+            raise Problem(
+                422,
+                f"the geometry expects data of shape {list(expected)} but dataset {dataset.id} holds {dataset.shape['shape']}",
+                errors=[{"field": "geometry", "message": "disagrees with the data"}],
+            )
+    if body.webhook_url is not None and not settings.webhook_secret:
+        raise Problem(
+            422,
+            "webhooks need TOMOSEG_WEBHOOK_SECRET on the server",
+            errors=[{"field": "webhook_url", "message": "not configured"}],
+        )
+    if store.count_active(principal.name) >= settings.max_active_jobs_per_key:
+        raise Problem(
+            429,
+            f"at most {settings.max_active_jobs_per_key} active jobs per API key",
+            headers={"Retry-After": "5"},
+        )
+    queue = body.queue or ("gpu" if params_json.get("device") == "cuda" else entry.queue)
+    row = JobRow(
+        id=new_id("job"),
+        owner=principal.name,
+        idempotency_key=idempotency_key,
+        state="queued",
+        algorithm=entry.name,
+        algorithm_version=entry.version,
+        params=params_json,
+        dataset_id=dataset.id,
+        geometry=geometry,
+        queue=queue,
+        progress={"fraction": 0.0, "stage": "queued"},
+        webhook_url=str(body.webhook_url) if body.webhook_url else None,
+    )
+    slabs = _slab_plan(entry.slab_separable, geometry or dataset.geometry, settings.slab_rows)
+    row.slabs_total = len(slabs)
+    try:
+        store.add_job(row)
+    except IntegrityError:  # a concurrent retry with the same Idempotency-Key won the race
+        existing = store.find_idempotent(principal.name, idempotency_key or "")
+        if existing is None:
+            raise
+        return existing, False
+    if slabs:
+        children = []
+        for lo, hi in slabs:
+            child = JobRow(
+                id=new_id("slab"),
+                owner=principal.name,
+                state="queued",
+                algorithm=entry.name,
+                algorithm_version=entry.version,
+                params=params_json,
+                dataset_id=dataset.id,
+                geometry=geometry,
+                queue=queue,
+                parent_id=row.id,
+                rows_lo=lo,
+                rows_hi=hi,
+                progress={},
+            )
+            store.add_job(child)
+            children.append(child)
+        for child in children:
+            executor.submit(child.id, queue)
+    else:
+        executor.submit(row.id, queue)
+    return row, True
+
+
+def _slab_plan(
+    separable: bool, geometry: dict[str, Any] | None, slab_rows: int
+) -> list[tuple[int, int]]:
+    if not separable or slab_rows <= 0 or not geometry or geometry.get("type") != "parallel3d":
+        return []
+    rows = int(geometry.get("detector", {}).get("rows", 0))
+    if rows <= slab_rows:
+        return []
+    return split_rows(rows, slab_rows)

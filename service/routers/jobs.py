@@ -1,0 +1,205 @@
+"""Jobs: submit, list, get, events (SSE), cancel, delete, artifacts."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import AsyncIterator
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+
+from service.auth import Principal, Reader, Submitter
+from service.deps import ExecutorDep, StorageDep, StoreDep
+from service.errors import Problem
+from service.jobs_service import job_public, submit_job
+from service.schemas import ArtifactList, ArtifactPublic, JobCreate, JobList, JobPublic
+from service.settings import SettingsDep
+from workers.jobs import JobState
+from workers.store import FINAL_STATES, JobRow, PageTokenError, Store
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+SSE_POLL_S = 0.2
+SSE_KEEPALIVE_S = 15.0
+
+
+def _owned(store: Store, job_id: str, principal: Principal) -> JobRow:
+    row = store.get_job(job_id)
+    if row is None or row.parent_id or (not principal.is_admin and row.owner != principal.name):
+        raise Problem(404, f"no job {job_id!r}")
+    return row
+
+
+@router.post("", status_code=202, response_model=JobPublic)
+def create_job(
+    body: JobCreate,
+    principal: Submitter,
+    settings: SettingsDep,
+    store: StoreDep,
+    storage: StorageDep,
+    executor: ExecutorDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JSONResponse:
+    row, created = submit_job(
+        body,
+        principal=principal,
+        idempotency_key=idempotency_key,
+        settings=settings,
+        store=store,
+        executor=executor,
+    )
+    public = job_public(store.get_job(row.id) or row, storage)
+    headers = {"Location": f"/v1/jobs/{row.id}"}
+    if not created:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(public.model_dump(mode="json"), status_code=202, headers=headers)
+
+
+@router.get("", response_model=JobList)
+def list_jobs(
+    principal: Reader,
+    settings: SettingsDep,
+    store: StoreDep,
+    storage: StorageDep,
+    state: JobState | None = None,
+    page_size: Annotated[int, Query(ge=1, le=1000)] = 50,
+    page_token: Annotated[str | None, Query(max_length=500)] = None,
+) -> JobList:
+    if page_size > settings.max_page_size:
+        raise Problem(
+            422,
+            f"page_size: at most {settings.max_page_size}",
+            errors=[{"field": "page_size", "message": "too large"}],
+        )
+    try:
+        rows, token = store.list_jobs(
+            state=state,
+            owner=None if principal.is_admin else principal.name,
+            page_size=page_size,
+            page_token=page_token,
+        )
+    except PageTokenError as exc:
+        raise Problem(
+            400, str(exc), errors=[{"field": "page_token", "message": "invalid"}]
+        ) from exc
+    return JobList(items=[job_public(r, storage) for r in rows], next_page_token=token)
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+def get_job(job_id: str, principal: Reader, store: StoreDep, storage: StorageDep) -> JobPublic:
+    return job_public(_owned(store, job_id, principal), storage)
+
+
+@router.post("/{job_id}/cancel", status_code=202, response_model=JobPublic)
+def cancel_job(
+    job_id: str, principal: Submitter, store: StoreDep, storage: StorageDep
+) -> JobPublic:
+    """Cooperative: a queued job is cancelled at once; a running one stops at its next iteration."""
+    _owned(store, job_id, principal)
+    row = store.request_cancel(job_id)
+    assert row is not None
+    return job_public(store.get_job(job_id) or row, storage)
+
+
+@router.delete("/{job_id}", status_code=204)
+def delete_job(job_id: str, principal: Submitter, store: StoreDep, storage: StorageDep) -> Response:
+    """Delete a job and its artifacts (an active job is cancelled first, then removed)."""
+    row = _owned(store, job_id, principal)
+    if row.state not in FINAL_STATES:
+        store.request_cancel(job_id)
+        row = store.get_job(job_id) or row
+        if row.state not in FINAL_STATES:
+            raise Problem(
+                409,
+                f"job {job_id} is {row.state}; it was asked to cancel, delete it once it has stopped",
+            )
+    store.delete_job(job_id)
+    storage.remove_job(job_id)
+    return Response(status_code=204)
+
+
+@router.get(
+    "/{job_id}/events",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
+async def job_events(
+    job_id: str,
+    request: Request,
+    principal: Reader,
+    store: StoreDep,
+    last_event_id: Annotated[str | None, Header(max_length=32)] = None,
+) -> StreamingResponse:
+    """Server-Sent Events: ``state`` and throttled ``progress`` events; resumable with Last-Event-ID."""
+    await run_in_threadpool(_owned, store, job_id, principal)
+    try:
+        after = int(last_event_id) if last_event_id else 0
+    except ValueError:
+        raise Problem(400, "Last-Event-ID must be an integer event id") from None
+
+    async def stream() -> AsyncIterator[bytes]:
+        last, idle = after, 0.0
+        yield b"retry: 1000\n\n"
+        while True:
+            events = await run_in_threadpool(store.events_after, job_id, last)
+            for ev in events:
+                last = ev.id
+                yield f"id: {ev.id}\nevent: {ev.kind}\ndata: {json.dumps(ev.data)}\n\n".encode()
+                if ev.kind == "state" and ev.data.get("state") in FINAL_STATES:
+                    return
+            if not events:
+                row = await run_in_threadpool(store.get_job, job_id)
+                if row is None or (
+                    row.state in FINAL_STATES
+                    and not await run_in_threadpool(store.events_after, job_id, last)
+                ):
+                    return
+                if await request.is_disconnected():
+                    return
+                idle += SSE_POLL_S
+                if idle >= SSE_KEEPALIVE_S:
+                    idle = 0.0
+                    yield b": keep-alive\n\n"
+                await asyncio.sleep(SSE_POLL_S)
+
+    return StreamingResponse(
+        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}
+    )
+
+
+@router.get("/{job_id}/artifacts", response_model=ArtifactList)
+def list_artifacts(
+    job_id: str, principal: Reader, store: StoreDep, storage: StorageDep
+) -> ArtifactList:
+    row = _owned(store, job_id, principal)
+    if row.state != "succeeded":
+        return ArtifactList(items=[])
+    return ArtifactList(
+        items=[
+            ArtifactPublic(**a, href=f"/v1/jobs/{job_id}/artifacts/{a['name']}")
+            for a in storage.artifacts(job_id)
+        ]
+    )
+
+
+@router.get(
+    "/{job_id}/artifacts/{name}",
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"application/octet-stream": {}}},
+        206: {"description": "partial content (Range)"},
+    },
+)
+def get_artifact(
+    job_id: str, name: str, principal: Reader, store: StoreDep, storage: StorageDep
+) -> FileResponse:
+    """One artifact; HTTP Range requests are answered with 206."""
+    row = _owned(store, job_id, principal)
+    path = storage.artifact_path(job_id, name) if row.state == "succeeded" else None
+    if path is None:
+        raise Problem(404, f"job {job_id} has no artifact {name!r}")
+    from workers.storage import media_type
+
+    return FileResponse(path, media_type=media_type(name), filename=name)

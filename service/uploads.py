@@ -1,0 +1,142 @@
+"""Streaming request bodies to disk: multipart (field ``file``) or raw, hashed, size-limited as it streams."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from fastapi import Request
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+from service.errors import Problem
+
+MAX_FORM_FIELD = 1024 * 1024
+SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_filename(name: str, default: str = "data.h5") -> str:
+    """A plain file name: no folders, no leading dots, only portable characters."""
+    base = SAFE_NAME.sub("_", Path(name.replace("\\", "/")).name).lstrip(".")
+    return base[:200] or default
+
+
+@dataclass
+class Received:
+    filename: str = ""
+    size: int = 0
+    sha256: str = ""
+    fields: dict[str, str] = field(default_factory=dict)
+
+
+class _SizeGuard:
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self.total = 0
+
+    def add(self, n: int) -> None:
+        self.total += n
+        if self.total > self.limit:
+            raise Problem(413, f"upload exceeds the limit of {self.limit} bytes")
+
+
+def check_declared_length(request: Request, limit: int) -> None:
+    """Refuse at once when Content-Length already says too much."""
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > limit + MAX_FORM_FIELD:
+        raise Problem(413, f"upload of {declared} bytes exceeds the limit of {limit} bytes")
+
+
+async def receive_raw(request: Request, target: Path, limit: int) -> Received:
+    """The request body is the file."""
+    guard, digest = _SizeGuard(limit), hashlib.sha256()
+    with open(target, "wb") as out:
+        async for chunk in request.stream():
+            guard.add(len(chunk))
+            digest.update(chunk)
+            out.write(chunk)
+    return Received(filename=target.name, size=guard.total, sha256=digest.hexdigest())
+
+
+async def receive_multipart(request: Request, target: Path, limit: int) -> Received:
+    """Parse multipart/form-data as it arrives; field ``file`` goes straight to ``target``."""
+    _, options = parse_options_header(request.headers.get("content-type", ""))
+    boundary = options.get(b"boundary")
+    if not boundary:
+        raise Problem(400, "multipart/form-data without a boundary")
+    guard, digest = _SizeGuard(limit), hashlib.sha256()
+    got = Received()
+    state: dict[str, Any] = {"name": None, "filename": None, "header": b"", "value": b"", "buf": []}
+    headers: dict[bytes, bytes] = {}
+    out: BinaryIO = open(target, "wb")  # noqa: SIM115 - closed in finally
+    seen_file = False
+
+    def on_part_begin() -> None:
+        headers.clear()
+        state.update(name=None, filename=None, buf=[])
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        state["header"] += data[start:end]
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        state["value"] += data[start:end]
+
+    def on_header_end() -> None:
+        headers[state["header"].lower()] = state["value"]
+        state["header"], state["value"] = b"", b""
+
+    def on_headers_finished() -> None:
+        _, disp = parse_options_header(headers.get(b"content-disposition", b""))
+        state["name"] = disp.get(b"name", b"").decode("utf-8", "replace")
+        filename = disp.get(b"filename")
+        state["filename"] = filename.decode("utf-8", "replace") if filename is not None else None
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        nonlocal seen_file
+        chunk = data[start:end]
+        if state["name"] == "file":
+            seen_file = True
+            guard.add(len(chunk))
+            digest.update(chunk)
+            out.write(chunk)
+        else:
+            state["buf"].append(chunk)
+            if sum(len(b) for b in state["buf"]) > MAX_FORM_FIELD:
+                raise Problem(
+                    413, f"form field {state['name']!r} is larger than {MAX_FORM_FIELD} bytes"
+                )
+
+    def on_part_end() -> None:
+        if state["name"] == "file":
+            got.filename = state["filename"] or "data.h5"
+        elif state["name"]:
+            got.fields[state["name"]] = b"".join(state["buf"]).decode("utf-8", "replace")
+
+    parser = MultipartParser(
+        boundary,
+        {
+            "on_part_begin": on_part_begin,
+            "on_header_field": on_header_field,
+            "on_header_value": on_header_value,
+            "on_header_end": on_header_end,
+            "on_headers_finished": on_headers_finished,
+            "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+        },
+    )
+    try:
+        async for chunk in request.stream():
+            parser.write(chunk)
+        parser.finalize()
+    finally:
+        out.close()
+    if not seen_file and not got.filename:
+        raise Problem(
+            422,
+            "multipart upload without a 'file' field",
+            errors=[{"field": "file", "message": "required"}],
+        )
+    got.size, got.sha256 = guard.total, digest.hexdigest()
+    return got

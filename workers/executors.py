@@ -1,0 +1,157 @@
+"""Two executors behind one interface: Celery over Redis, and a local spawn process pool."""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import threading
+from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Protocol
+
+from workers.settings import Settings
+from workers.store import Store
+
+log = logging.getLogger(__name__)
+
+
+class Executor(Protocol):
+    """Where jobs run; the job store stays the record either way."""
+
+    kind: str
+
+    def submit(self, job_id: str, queue: str) -> None: ...
+
+    def ping(self) -> None:
+        """Raise when the executor (broker) is unreachable."""
+
+    def queue_depth(self) -> dict[str, int]: ...
+
+    def broker_epoch(self) -> str | None:
+        """An id that changes when the broker restarted (messages may be lost); None if n/a."""
+
+    def shutdown(self) -> None: ...
+
+
+class LocalExecutor:
+    """A process pool (spawn start method) inside the ``tomoseg serve`` process."""
+
+    kind = "local"
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self._settings_json = settings.model_dump(mode="json")
+        self._lock = threading.Lock()
+        self._inflight: dict[Future, str] = {}
+        self._pending = 0
+        self._pool = self._new_pool()
+        self._closed = False
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(
+            max_workers=self.settings.local_workers,
+            mp_context=multiprocessing.get_context("spawn"),
+        )
+
+    def submit(self, job_id: str, queue: str = "cpu") -> None:
+        from workers.tasks import run_job_json
+
+        with self._lock:
+            if self._closed:
+                return
+            future = self._pool.submit(run_job_json, job_id, self._settings_json)
+            self._inflight[future] = job_id
+        future.add_done_callback(self._done)
+
+    def _done(self, future: Future) -> None:
+        with self._lock:
+            job_id = self._inflight.pop(future, None)
+        if job_id is None or self._closed:
+            return
+        exc = future.exception()
+        if isinstance(exc, BrokenProcessPool):
+            # A pool process died (killed, out of memory): the store knows which job it held.
+            self._recover(job_id)
+        elif exc is not None:
+            log.error("local job %s crashed outside the task: %s", job_id, exc)
+        else:
+            result = future.result()
+            if result.get("outcome") == "leased":
+                timer = threading.Timer(
+                    result.get("lease_remaining_s", 1.0) + 0.5, self.submit, (job_id,)
+                )
+                timer.daemon = True
+                timer.start()
+
+    def _recover(self, job_id: str) -> None:
+        with self._lock:
+            if self._pool._broken:  # type: ignore[attr-defined]
+                self._pool.shutdown(wait=False, cancel_futures=False)
+                self._pool = self._new_pool()
+        Store(self.settings.store_url).requeue(
+            job_id, "local worker process died", only_expired=False
+        )
+        self.submit(job_id)
+
+    def ping(self) -> None:
+        if self._closed:
+            raise RuntimeError("the local executor is shut down")
+
+    def queue_depth(self) -> dict[str, int]:
+        with self._lock:
+            return {"local": len(self._inflight)}
+
+    def broker_epoch(self) -> str | None:
+        return None
+
+    def shutdown(self) -> None:
+        with self._lock:
+            self._closed = True
+        # A running job is abandoned: the store requeues it when the server starts again.
+        processes = list((getattr(self._pool, "_processes", None) or {}).values())
+        self._pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            if proc.is_alive():
+                proc.terminate()
+
+
+class CeleryExecutor:
+    """Publish job ids to Redis queues ``cpu`` / ``gpu``; Celery workers run them."""
+
+    kind = "celery"
+
+    def __init__(self, settings: Settings) -> None:
+        from workers.celery_app import make_celery
+
+        self.settings = settings
+        self.app = make_celery(settings)
+
+    def submit(self, job_id: str, queue: str = "cpu") -> None:
+        from workers.celery_app import TASK_NAME
+
+        self.app.send_task(TASK_NAME, args=[job_id], queue=queue, retry=True)
+
+    def _redis(self):  # noqa: ANN202 - a redis.Redis client
+        import redis
+
+        return redis.Redis.from_url(
+            self.settings.broker_url or "", socket_timeout=2, socket_connect_timeout=2
+        )
+
+    def ping(self) -> None:
+        self._redis().ping()
+
+    def queue_depth(self) -> dict[str, int]:
+        client = self._redis()
+        return {q: int(client.llen(q)) for q in ("cpu", "gpu")}  # type: ignore[arg-type]
+
+    def broker_epoch(self) -> str | None:
+        info = self._redis().info("server")
+        return str(info.get("run_id"))
+
+    def shutdown(self) -> None:
+        self.app.close()
+
+
+def make_executor(settings: Settings) -> Executor:
+    return CeleryExecutor(settings) if settings.broker_url else LocalExecutor(settings)

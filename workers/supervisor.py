@@ -1,0 +1,105 @@
+"""The supervisor thread of the API process: requeues jobs of dead workers, resends after a broker
+restart, and prunes expired artifacts (the retention policy)."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from workers.executors import Executor
+from workers.settings import Settings
+from workers.storage import Storage
+from workers.store import Store, utcnow
+
+log = logging.getLogger(__name__)
+
+
+def prune_expired(store: Store, storage: Storage) -> int:
+    """Remove the artifacts of jobs past their expiry (records stay, marked pruned)."""
+    pruned = 0
+    for row in store.expired_jobs():
+        storage.remove_job(row.id)
+        with store.session() as s:
+            from workers.store import JobRow
+
+            job = s.get(JobRow, row.id)
+            if job is not None:
+                job.expires = None
+                job.summary = dict(job.summary or {}, artifacts_pruned=utcnow().isoformat())
+        pruned += 1
+    return pruned
+
+
+def recover_on_start(store: Store, executor: Executor) -> int:
+    """After a restart of a local deployment no job can still be running: queue them all again."""
+    count = 0
+    for row in store.jobs_in_states(("running", "cancelling")):
+        store.requeue(row.id, "server restarted", only_expired=False)
+    for row in store.jobs_in_states(("queued",)):
+        if row.slabs_total == 0:
+            executor.submit(row.id, row.queue)
+            count += 1
+    return count
+
+
+class Supervisor(threading.Thread):
+    """Periodic housekeeping; every action is a conditional update, so several API processes agree."""
+
+    def __init__(self, settings: Settings, executor: Executor) -> None:
+        super().__init__(daemon=True, name="tomoseg-supervisor")
+        self.settings, self.executor = settings, executor
+        self.store, self.storage = Store(settings.store_url), Storage(settings.data_dir)
+        self.stopped = threading.Event()
+        self.interval = max(0.5, min(5.0, settings.lease_seconds / 3))
+        self._epoch: str | None = None
+        self._last_prune = 0.0
+
+    def run(self) -> None:
+        while not self.stopped.wait(self.interval):
+            try:
+                self.tick()
+            except Exception:
+                log.warning("supervisor tick failed", exc_info=True)
+
+    def tick(self) -> None:
+        now = utcnow()
+        for row in self.store.jobs_in_states(("running", "cancelling")):
+            if row.slabs_total or row.lease_expires is None:
+                continue  # a slab parent has no lease; its children do
+            expires = (
+                row.lease_expires
+                if row.lease_expires.tzinfo
+                else row.lease_expires.replace(tzinfo=now.tzinfo)
+            )
+            if expires >= now:
+                continue
+            if self.store.requeue(row.id, "lease expired: worker lost"):
+                log.warning("job %s lost its worker; queued again", row.id)
+                self.executor.submit(row.id, row.queue)
+        self._check_broker()
+        if (
+            self.settings.retention_days > 0
+            and time.monotonic() - self._last_prune > self.settings.prune_interval_s
+        ):
+            self._last_prune = time.monotonic()
+            prune_expired(self.store, self.storage)
+
+    def _check_broker(self) -> None:
+        try:
+            epoch = self.executor.broker_epoch()
+        except Exception:
+            return  # broker down: /readyz says so; resend when it is back
+        if epoch is None:
+            return
+        if self._epoch is not None and epoch != self._epoch:
+            # The broker restarted (Redis without persistence loses queued messages): resend every
+            # queued job; a message that survived only yields a duplicate that exits at once.
+            for row in self.store.jobs_in_states(("queued",)):
+                if row.slabs_total == 0:
+                    self.executor.submit(row.id, row.queue)
+            log.warning("broker restarted: queued jobs sent again")
+        self._epoch = epoch
+
+    def stop(self) -> None:
+        self.stopped.set()
