@@ -1,0 +1,290 @@
+"""DALM (paper A Algorithm 3): project the ALM, estimate attenuations (eq. 6), move interfaces (eq. 7)
+with DSC, until the mean displacement falls under a threshold or the iteration budget is spent."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from algorithms.dalm import dsc
+from algorithms.dalm.alm import ALM, circle_alm, edge_table
+from algorithms.dalm.init import initial_alm
+from algorithms.dalm.projection import (
+    DetectorModel,
+    project_label_sinograms,
+    sample_residual_sum,
+    triangle_system_matrix,
+)
+from algorithms.geometry import Fan2D, Parallel2D
+from algorithms.progress import Callback, IterationState, notify
+
+
+@dataclass(frozen=True)
+class DALMParams:
+    """Defaults from paper A §VI-B (l0 = 4 px, alpha = 8, 200 PDHG iterations, l1 = 4 px,
+    lambda = 0.01, tau = 0.2, at most 500 iterations); lengths in pixels of the volume grid."""
+
+    materials: int = 2
+    init: str = "tv"
+    l0: float = 4.0
+    alpha: float = 8.0
+    pdhg_iterations: int = 200
+    l1: float = 4.0
+    lam: float = 0.01
+    tau: float = 0.2
+    max_iterations: int = 500
+    tol: float = 0.01
+    circle_radius: float = 0.5
+    relabel_every: int = 10
+    background_fixed: bool = True
+    max_step: float = 1.0  # in units of l1: no vertex is sent further than this per iteration
+
+
+@dataclass
+class DALMResult:
+    alm: ALM
+    convergence: list[dict] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    initial_nu: np.ndarray | None = None
+
+
+def estimate_attenuations(
+    per_label: np.ndarray, data: np.ndarray, current: np.ndarray, fixed: np.ndarray
+) -> np.ndarray:
+    """Normal equations of paper A eq. 5-6 for the free labels (fixed ones, e.g. the background at
+    0, move to the right-hand side); labels absent from the mesh keep their value."""
+    n_labels = per_label.shape[0]
+    flat = per_label.reshape(n_labels, -1)
+    present = np.abs(flat).sum(axis=1) > 0
+    free = present & ~fixed
+    out = current.copy()
+    if not np.any(free):
+        return out
+    known = ~free
+    rhs_data = data.ravel() - current[known] @ flat[known]
+    gram = flat[free] @ flat[free].T
+    rhs = flat[free] @ rhs_data
+    try:
+        out[free] = np.linalg.solve(gram, rhs)
+    except np.linalg.LinAlgError:
+        out[free] = np.linalg.lstsq(gram, rhs, rcond=None)[0]
+    return out
+
+
+def interface_forces(
+    alm: ALM, residual_sum_at: np.ndarray, tau: float, lam: float, scale: float
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Displacements of interface vertices by paper A eq. 7.
+
+    Every interface edge a -> b (label l on its left, k on its right) pushes its two ends along its
+    unit normal out of l by (mu_l - mu_k) * R_v, R_v the residual summed over angles at the end's
+    detector positions; a vertex takes the length-weighted mean over its interface edges, so
+    junctions (three or more labels) get the resultant of their edges' normals. lambda * kappa N
+    is the discrete length gradient: the sum over interface edges of the unit vectors leaving the
+    vertex over half their summed length (Frenet curvature for two edges, Young's balance at
+    junctions). ``scale`` = 1 / (angles * mu_max^2) makes tau unit-free.
+    Returns (vertex indices, displacements (K, 2), mean |displacement| before tau)."""
+    edges, left, right = alm.interface_edges()
+    inner = right >= 0
+    edges, left, right = edges[inner], left[inner], right[inner]
+    n_vert = len(alm.vertices)
+    if len(edges) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), 0.0
+    a, b = edges[:, 0], edges[:, 1]
+    vec = alm.vertices[b] - alm.vertices[a]
+    length = np.linalg.norm(vec, axis=1)
+    unit = vec / np.maximum(length, 1e-12)[:, None]
+    normal = np.stack([unit[:, 1], -unit[:, 0]], axis=1)  # right of a -> b: out of the left label
+    jump = alm.attenuations[left] - alm.attenuations[right]
+    weighted = (jump * length)[:, None] * normal
+    push = np.zeros((n_vert, 2))
+    weight = np.zeros(n_vert)
+    tangent = np.zeros((n_vert, 2))
+    for end, sign in ((a, 1.0), (b, -1.0)):
+        np.add.at(push, end, weighted)
+        np.add.at(weight, end, length)
+        np.add.at(tangent, end, sign * unit)
+    verts = np.nonzero(weight > 0)[0]
+    data_term = push[verts] / weight[verts, None] * residual_sum_at[verts, None]
+    curvature = tangent[verts] / (0.5 * weight[verts, None])
+    force = (data_term + lam * curvature) * scale
+    magnitude = float(np.linalg.norm(force, axis=1).mean())
+    return verts, tau * force, magnitude
+
+
+def _neighbour_labels(alm: ALM) -> np.ndarray:
+    """Label across each edge j of every triangle, -1 on the domain boundary, shape (F, 3)."""
+    n_tri = len(alm.triangles)
+    _half, twin = edge_table(alm.triangles)
+    nbr = np.where(twin >= 0, twin % n_tri, -1).reshape(3, n_tri).T
+    return np.where(nbr >= 0, alm.labels[np.maximum(nbr, 0)], -1)
+
+
+def relabel_triangles(
+    alm: ALM, residual: np.ndarray, det: DetectorModel, lam: float, max_fraction: float = 0.02
+) -> int:
+    """Label moves: give a triangle another label where that lowers the energy (3).
+
+    DSC alone cannot open a hole inside a region, start a material no front reaches (the paper's
+    circle-initialisation limit, §IV), or finish off a one-triangle-wide filament whose residual
+    has gone flat. With A_t the triangle's sinogram and d = mu_new - mu_old, the energy changes by
+    exactly -d <r, A_t> + d^2/2 ||A_t||^2 + lambda * (change of interface length); triangles are
+    screened with a centroid back-projection, scored exactly, and changed in order of the largest
+    decrease, no two sharing a vertex (so the scores stay exact)."""
+    if alm.num_labels < 2:
+        return 0
+    n_tri = len(alm.triangles)
+    nbr_lab = _neighbour_labels(alm)
+    corners = alm.vertices[alm.triangles]
+    lengths = np.linalg.norm(corners[:, [1, 2, 0]] - corners, axis=2)
+    inside = nbr_lab >= 0
+    old_iface = ((nbr_lab != alm.labels[:, None]) & inside) * lengths
+    # change of interface length for every (triangle, new label)
+    labels_all = np.arange(alm.num_labels)
+    new_iface = ((nbr_lab[:, :, None] != labels_all[None, None, :]) & inside[:, :, None]) * lengths[
+        :, :, None
+    ]
+    d_len = new_iface.sum(axis=1) - old_iface.sum(axis=1)[:, None]
+    areas = alm.areas()
+    approx = sample_residual_sum(corners.mean(axis=1), residual, det) * areas / det.du
+    deltas = alm.attenuations[None, :] - alm.attenuations[alm.labels][:, None]
+    gain = deltas * approx[:, None] - lam * d_len
+    gain[np.arange(n_tri), alm.labels] = -np.inf
+    best = np.argmax(gain, axis=1)
+    score = gain[np.arange(n_tri), best]
+    n_keep = max(1, int(max_fraction * n_tri))
+    order = np.argsort(-score)[:n_keep]
+    order = order[score[order] > 0]
+    if len(order) == 0:
+        return 0
+    system = triangle_system_matrix(alm.vertices, alm.triangles[order], det).tocsc()
+    inner = system.T @ residual.ravel()
+    sq = np.asarray(system.multiply(system).sum(axis=0)).ravel()
+    d = deltas[order, best[order]]
+    change = -d * inner + 0.5 * d * d * sq + lam * d_len[order, best[order]]
+    used = np.zeros(len(alm.vertices), dtype=bool)
+    done = 0
+    for q in np.argsort(change):
+        if change[q] >= 0:
+            break
+        tri = alm.triangles[order[q]]
+        if used[tri].any():
+            continue
+        used[tri] = True
+        alm.labels[order[q]] = int(best[order[q]])
+        done += 1
+    return done
+
+
+def dalm(
+    data: np.ndarray,
+    geometry: Parallel2D | Fan2D,
+    params: DALMParams | None = None,
+    *,
+    callback: Callback | None = None,
+    truth_attenuations: np.ndarray | None = None,
+) -> DALMResult:
+    """Segment a 2D sinogram (angles, detector) into ``params.materials`` labels (background
+    included) by deforming an attenuation-labelled mesh (paper A Algorithm 3).
+
+    Works in pixel units of ``geometry.volume``; the returned ALM's vertices are in pixels (x right,
+    y up, origin at the grid centre) and its attenuations per pixel: divide by the voxel size for
+    per-unit-length values. ``truth_attenuations`` (per pixel) adds the paper's Fig. 9b error to
+    the convergence record."""
+    params = params or DALMParams()
+    if params.materials < 2:
+        raise ValueError(
+            f"materials counts the background too and must be >= 2, got {params.materials}"
+        )
+    det = DetectorModel.from_geometry(geometry)
+    data = np.asarray(data, dtype=np.float64)
+    if data.shape != det.shape:
+        raise ValueError(f"sinogram shape {data.shape} does not match the geometry {det.shape}")
+    shape = (int(geometry.volume.shape[0]), int(geometry.volume.shape[1]))
+    timings = {"initialisation": 0.0, "projection_and_estimates": 0.0, "deformation": 0.0}
+    t0 = time.perf_counter()
+    nu = None
+    if params.init == "circle":
+        alm = circle_alm(shape, params.l0, params.circle_radius)
+        if params.materials > 2:
+            alm.attenuations = np.linspace(0.0, 1.0, params.materials)
+    else:
+        alm, nu = initial_alm(
+            data,
+            det,
+            shape,
+            materials=params.materials,
+            method=params.init,
+            edge_length=params.l0,
+            alpha=params.alpha,
+            iterations=params.pdhg_iterations,
+        )
+    alm.fixed = np.zeros(alm.num_labels, dtype=bool)
+    alm.fixed[0] = params.background_fixed
+    dsc_params = dsc.DSCParams(edge_length=params.l1)
+    if params.l0 != params.l1:
+        dsc.resize(alm, dsc_params)
+    timings["initialisation"] = time.perf_counter() - t0
+    records: list[dict] = []
+    n_angles = det.n_angles
+    for it in range(1, params.max_iterations + 1):
+        t1 = time.perf_counter()
+        edges, left, right = alm.interface_edges()
+        per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
+        alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
+        estimate = np.tensordot(alm.attenuations, per_label, axes=1)
+        residual = data - estimate
+        topo = dsc.build_topology(alm)
+        r_sum = np.zeros(len(alm.vertices))
+        movable = np.nonzero(topo.interface & ~topo.boundary)[0]
+        r_sum[movable] = sample_residual_sum(alm.vertices[movable], residual, det)
+        mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
+        scale = 1.0 / (n_angles * mu_max**2)
+        verts, disp, magnitude = interface_forces(alm, r_sum, params.tau, params.lam, scale)
+        keep = ~topo.boundary[verts]
+        verts, disp = verts[keep], disp[keep]
+        cap = params.max_step * params.l1
+        norms = np.linalg.norm(disp, axis=1)
+        disp *= np.minimum(1.0, cap / np.maximum(norms, 1e-12))[:, None]
+        timings["projection_and_estimates"] += time.perf_counter() - t1
+        record = {
+            "iteration": it,
+            "residual": float(np.mean(residual**2)),
+            "attenuations": alm.attenuations.tolist(),
+            "mean_displacement": float(np.linalg.norm(disp, axis=1).mean()) if len(disp) else 0.0,
+            "force": magnitude,
+            "vertices": len(alm.vertices),
+            "triangles": len(alm.triangles),
+            "interface_vertices": int(topo.interface.sum()),
+        }
+        if truth_attenuations is not None:
+            record["attenuation_error"] = float(
+                np.mean(np.abs(alm.attenuations - np.asarray(truth_attenuations)))
+            )
+        t2 = time.perf_counter()
+        relabelled = 0
+        if params.relabel_every and it % params.relabel_every == 0:
+            relabelled = relabel_triangles(alm, residual, det, params.lam)
+        record["relabelled"] = relabelled
+        dsc.deform(alm, verts, disp, dsc_params)
+        timings["deformation"] += time.perf_counter() - t2
+        records.append(record)
+        stop = notify(
+            callback,
+            IterationState(
+                it,
+                params.max_iterations,
+                {"residual": record["residual"], "mean_displacement": record["mean_displacement"]},
+                stage="deform",
+            ),
+        )
+        if stop or (record["mean_displacement"] < params.tol and relabelled == 0 and it > 1):
+            break
+    # final attenuations for the final mesh
+    edges, left, right = alm.interface_edges()
+    per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
+    alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
+    timings["total"] = time.perf_counter() - t0
+    return DALMResult(alm, records, timings, nu)
