@@ -130,7 +130,9 @@ class _Flat2D(_Base):
         super().__post_init__()
         if int(self.det_count) != self.det_count or self.det_count < 1:
             raise ValueError(f"detector count must be a positive integer, got {self.det_count!r}")
+        object.__setattr__(self, "det_count", int(self.det_count))
         _positive("detector spacing", self.det_spacing)
+        object.__setattr__(self, "det_spacing", float(self.det_spacing))
 
     @property
     def sinogram_shape(self) -> tuple[int, int]:
@@ -197,6 +199,8 @@ class _Flat3D(_Base):
         for name, n in (("rows", self.det_rows), ("cols", self.det_cols)):
             if int(n) != n or n < 1:
                 raise ValueError(f"detector {name} must be a positive integer, got {n!r}")
+        object.__setattr__(self, "det_rows", int(self.det_rows))
+        object.__setattr__(self, "det_cols", int(self.det_cols))
         if len(self.det_spacing) != 2:
             raise ValueError("3D detector spacing is [row_spacing, col_spacing]")
         for s in self.det_spacing:

@@ -52,6 +52,14 @@ class VolumeSpec(BaseModel):
     shape: list[Annotated[int, Field(ge=1, le=MAX_DET)]] = Field(min_length=2, max_length=3)
     voxel_size: list[PositiveFloat] | PositiveFloat = 1.0
 
+    @model_validator(mode="after")
+    def _check_sizes(self) -> VolumeSpec:
+        if isinstance(self.voxel_size, list) and len(self.voxel_size) != len(self.shape):
+            raise ValueError(
+                f"volume.voxel_size has {len(self.voxel_size)} entries, shape has {len(self.shape)}"
+            )
+        return self
+
     def grid(self) -> VolumeGrid:
         vs = self.voxel_size
         sizes = [float(v) for v in vs] if isinstance(vs, list) else [float(vs)] * len(self.shape)

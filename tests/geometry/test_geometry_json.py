@@ -1,0 +1,158 @@
+"""Geometry value objects and the geometry JSON (contract §1): round trips and clear rejections."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from algorithms.geometry import Cone3D, Fan2D, Parallel2D, Parallel3D, VolumeGrid
+from algorithms.geometry_schema import geometry_from_json, geometry_to_json, parse_geometry
+
+EXAMPLES = {
+    "parallel2d": {
+        "version": 1,
+        "type": "parallel2d",
+        "angles_deg": [0.0, 6.0, 12.0],
+        "detector": {"count": 256, "spacing": 1.0},
+        "center_offset": 0.0,
+        "volume": {"shape": [256, 256], "voxel_size": 1.0},
+        "units": "mm",
+    },
+    "fan2d": {
+        "type": "fan2d",
+        "angles_deg": {"start": 0, "stop": 360, "count": 90},
+        "detector": {"count": 384, "spacing": 0.8},
+        "source_origin": 500.0,
+        "origin_detector": 250.0,
+        "center_offset": -1.25,
+    },
+    "parallel3d": {
+        "type": "parallel3d",
+        "angles_deg": {"start": -60, "stop": 60, "count": 61, "endpoint": True},
+        "detector": {"rows": 32, "cols": 64, "spacing": [1.0, 1.0]},
+        "volume": {"shape": [32, 64, 64], "voxel_size": [1.0, 1.0, 1.0]},
+    },
+    "cone3d": {
+        "type": "cone3d",
+        "angles_deg": {"start": 0, "stop": 360, "count": 120},
+        "detector": {"rows": 96, "cols": 128, "spacing": 0.2},
+        "source_origin": 100.0,
+        "origin_detector": 50.0,
+        "units": "cm",
+    },
+}
+TYPES = {"parallel2d": Parallel2D, "fan2d": Fan2D, "parallel3d": Parallel3D, "cone3d": Cone3D}
+
+
+@pytest.mark.parametrize("name", list(EXAMPLES))
+def test_geometry_json_round_trip(name: str) -> None:
+    geometry = geometry_from_json(EXAMPLES[name])
+    assert isinstance(geometry, TYPES[name])
+    again = geometry_from_json(geometry_to_json(geometry))
+    np.testing.assert_allclose(again.angles_array(), geometry.angles_array(), rtol=0, atol=1e-12)
+    same_angles = dataclasses.replace(again, angles=geometry.angles)
+    assert same_angles == geometry
+    assert hash(same_angles) == hash(geometry)  # frozen values are usable as cache keys
+    # the JSON string form parses to the same object
+    import json
+
+    assert geometry_from_json(json.dumps(geometry_to_json(geometry))) == again
+
+
+def test_angle_range_and_degrees_to_radians() -> None:
+    geometry = geometry_from_json(EXAMPLES["parallel3d"])
+    assert geometry.num_angles == 61
+    assert math.isclose(geometry.angles[0], math.radians(-60))
+    assert math.isclose(geometry.angles[-1], math.radians(60))
+    assert geometry.data_shape == (61, 32, 64)
+
+
+def test_default_volume_covers_the_detector_at_the_magnification() -> None:
+    fan = geometry_from_json(EXAMPLES["fan2d"])
+    assert fan.volume.shape == (384, 384)
+    assert math.isclose(fan.volume.voxel_size[0], 0.8 / 1.5)
+    cone = geometry_from_json(EXAMPLES["cone3d"])
+    assert cone.volume.shape == (96, 128, 128)
+    assert math.isclose(cone.volume.voxel_size[2], 0.2 / 1.5)
+    assert cone.units == "cm"
+
+
+def test_auto_center_offset_needs_an_estimate() -> None:
+    spec = parse_geometry({**EXAMPLES["parallel2d"], "center_offset": "auto"})
+    assert spec.needs_center_estimate
+    with pytest.raises(ValueError, match="center_offset"):
+        spec.to_geometry()
+    assert spec.to_geometry(center_offset=1.5).center_offset == 1.5
+
+
+BAD = [
+    ({"type": "parallel2d", "detector": {"rows": 4, "cols": 4}}, "detector"),
+    ({"type": "parallel3d", "detector": {"count": 4}}, "detector"),
+    ({"type": "fan2d", "source_origin": None}, "source_origin"),
+    ({"source_origin": 10.0}, "source_origin"),
+    ({"angles_deg": []}, "angles_deg"),
+    ({"angles_deg": {"start": 0, "stop": 180, "count": 0}}, "count"),
+    ({"detector": {"count": 0}}, "count"),
+    ({"detector": {"count": 16, "spacing": -1.0}}, "spacing"),
+    ({"volume": {"shape": [4, 4, 4]}}, "volume.shape"),
+    ({"volume": {"shape": [4, 4], "voxel_size": [1.0, 1.0, 1.0]}}, "voxel_size"),
+    ({"volume": {"shape": [4, 4], "voxel_size": 0.0}}, "voxel_size"),
+    ({"center_offset": "middle"}, "center_offset"),
+    ({"version": 2}, "version"),
+    ({"colour": "red"}, "colour"),
+    ({"type": "helical"}, "type"),
+]
+
+
+@pytest.mark.parametrize("change,field", BAD, ids=[f for _, f in BAD])
+def test_contradictory_geometry_is_rejected_naming_the_field(change: dict, field: str) -> None:
+    data = {**EXAMPLES["parallel2d"], **change}
+    with pytest.raises(ValidationError) as info:
+        parse_geometry(data)
+    assert field.split(".")[-1] in str(info.value)
+
+
+def test_fan_geometry_needs_both_distances() -> None:
+    data = dict(EXAMPLES["fan2d"])
+    del data["origin_detector"]
+    with pytest.raises(ValidationError, match="origin_detector"):
+        parse_geometry(data)
+
+
+def test_domain_objects_reject_bad_values_with_the_name() -> None:
+    grid = VolumeGrid(shape=(8, 8), voxel_size=(1.0, 1.0))
+    with pytest.raises(ValueError, match="angle list is empty"):
+        Parallel2D(angles=(), det_count=8, volume=grid)
+    with pytest.raises(ValueError, match="detector count"):
+        Parallel2D(angles=(0.0,), det_count=0, volume=grid)
+    with pytest.raises(ValueError, match="source_origin"):
+        Fan2D(angles=(0.0,), det_count=8, source_origin=0.0, origin_detector=1.0, volume=grid)
+    with pytest.raises(ValueError, match="3D volume"):
+        Parallel3D(angles=(0.0,), det_rows=8, det_cols=8, volume=grid)
+    with pytest.raises(ValueError, match="voxel_size"):
+        VolumeGrid(shape=(8, 8), voxel_size=(1.0,))
+    with pytest.raises(ValueError, match="center_offset"):
+        Parallel2D(angles=(0.0,), det_count=8, center_offset=float("nan"), volume=grid)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        grid.shape = (4, 4)  # type: ignore[misc]
+
+
+def test_world_frame_conventions() -> None:
+    grid = VolumeGrid(shape=(4, 3), voxel_size=(2.0, 1.0))
+    np.testing.assert_allclose(grid.x_centers(), [-1.0, 0.0, 1.0])
+    np.testing.assert_allclose(grid.y_centers(), [3.0, 1.0, -1.0, -3.0])  # row 0 at +y
+    geometry = Parallel2D(angles=(0.0,), det_count=4, det_spacing=0.5, volume=grid)
+    np.testing.assert_allclose(geometry.det_centers(), [-0.75, -0.25, 0.25, 0.75])
+    assert geometry.with_center_offset(2.0).axis_u() == 1.0
+    assert geometry.det_count == 4 and isinstance(geometry.det_count, int)
+
+
+def test_slice_geometry_of_parallel3d() -> None:
+    geometry = geometry_from_json({**EXAMPLES["parallel3d"], "center_offset": 0.5})
+    assert isinstance(geometry, Parallel3D)
+    sl = geometry.slice_geometry()
+    assert sl.volume.shape == (64, 64) and sl.det_count == 64 and sl.center_offset == 0.5
