@@ -1,0 +1,45 @@
+"""Helpers shared by the service and integration tests (tiny datasets, geometry, polling)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+from fastapi.testclient import TestClient
+
+
+def write_dx(
+    path: Path, shape: tuple[int, int, int] = (8, 1, 16), seed: int = 0, theta: bool = True
+) -> Path:
+    """A tiny Data Exchange file of line integrals (angles, rows, cols)."""
+    rng = np.random.default_rng(seed)
+    with h5py.File(path, "w") as fh:
+        fh.create_dataset("exchange/data", data=rng.random(shape, dtype=np.float32))
+        if theta:
+            fh.create_dataset("exchange/theta", data=np.linspace(0, 180, shape[0], endpoint=False))
+    return path
+
+
+def geometry_2d(angles: int = 8, det: int = 16) -> dict[str, Any]:
+    return {
+        "version": 1,
+        "type": "parallel2d",
+        "angles_deg": {"start": 0, "stop": 180, "count": angles},
+        "detector": {"count": det, "spacing": 1.0},
+    }
+
+
+def wait_state(
+    client: TestClient, job_id: str, states: tuple[str, ...], timeout: float = 30.0
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["state"] in states:
+            return job
+        if time.monotonic() > deadline:
+            raise AssertionError(f"job {job_id} still {job['state']} after {timeout} s")
+        time.sleep(0.05)

@@ -1,0 +1,223 @@
+"""Bad input: exact status codes, problem+json bodies, and nothing left stored."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from svc_helpers import geometry_2d, write_dx
+
+from workers.settings import Settings
+
+
+def assert_problem(response: Any, status: int, needle: str = "") -> dict[str, Any]:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body = response.json()
+    assert body["status"] == status and body["title"] and body["detail"]
+    if needle:
+        assert needle in json.dumps(body), body
+    return body
+
+
+def assert_nothing_stored(client: TestClient, settings: Settings) -> None:
+    assert client.get("/v1/datasets").json()["items"] == []
+    leftovers = list((settings.data_dir / "datasets").iterdir())
+    assert leftovers == [], leftovers
+
+
+def upload(
+    client: TestClient, path: Path, content_type: str = "application/x-hdf5", geometry: Any = None
+) -> Any:
+    data = {"geometry": json.dumps(geometry)} if geometry is not None else {}
+    with open(path, "rb") as fh:
+        return client.post("/v1/datasets", files={"file": (path.name, fh, content_type)}, data=data)
+
+
+def test_truncated_hdf5_is_422(client: TestClient, settings: Settings, tmp_path: Path) -> None:
+    path = write_dx(tmp_path / "t.h5", shape=(32, 1, 64))
+    raw = path.read_bytes()
+    path.write_bytes(raw[: len(raw) // 2])
+    assert_problem(upload(client, path), 422, "truncated")
+    assert_nothing_stored(client, settings)
+
+
+def test_non_hdf5_file_is_415(client: TestClient, settings: Settings, tmp_path: Path) -> None:
+    path = tmp_path / "notes.h5"
+    path.write_text("this is not a scan\n" * 10)
+    assert_problem(upload(client, path), 415, "not an HDF5")
+    assert_nothing_stored(client, settings)
+
+
+def test_wrong_content_type_is_415(client: TestClient, settings: Settings) -> None:
+    response = client.post("/v1/datasets", content=b"hello", headers={"content-type": "text/plain"})
+    assert_problem(response, 415, "text/plain")
+    assert_nothing_stored(client, settings)
+
+
+def test_geometry_disagreeing_with_data_is_422(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    path = write_dx(tmp_path / "g.h5", shape=(8, 1, 16))
+    body = assert_problem(
+        upload(client, path, geometry=geometry_2d(angles=9, det=16)), 422, "[9, 16]"
+    )
+    assert "[8, 1, 16]" in body["detail"]
+    assert_nothing_stored(client, settings)
+
+
+def test_invalid_geometry_json_names_the_field(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    path = write_dx(tmp_path / "g.h5")
+    bad = dict(geometry_2d(), detector={"count": -3})
+    assert_problem(upload(client, path, geometry=bad), 422, "geometry.detector")
+    assert_nothing_stored(client, settings)
+
+
+def test_nan_data_is_422(client: TestClient, settings: Settings, tmp_path: Path) -> None:
+    path = tmp_path / "nan.h5"
+    data = np.ones((8, 1, 16), np.float32)
+    data[3, 0, 5] = np.nan
+    with h5py.File(path, "w") as fh:
+        fh["exchange/data"] = data
+    assert_problem(upload(client, path), 422, "NaN")
+    assert_nothing_stored(client, settings)
+
+
+def test_absurd_dimensions_are_422(client: TestClient, settings: Settings, tmp_path: Path) -> None:
+    path = tmp_path / "huge.h5"
+    with h5py.File(path, "w") as fh:  # declared, never written: a tiny file claiming 10^15 voxels
+        fh.create_dataset(
+            "exchange/data", shape=(100_000, 100_000, 100_000), dtype="f4", chunks=(1, 64, 64)
+        )
+    assert path.stat().st_size < 1_000_000
+    assert_problem(upload(client, path), 422, "exceeds the limits")
+    assert_nothing_stored(client, settings)
+
+
+def test_oversize_upload_is_413(client: TestClient, settings: Settings, tmp_path: Path) -> None:
+    path = tmp_path / "big.npy"
+    np.save(path, np.zeros(settings.max_upload_bytes // 4 + 1000, np.float32))
+    assert_problem(upload(client, path, "application/octet-stream"), 413, "limit")
+    assert_nothing_stored(client, settings)
+
+
+def test_oversize_raw_stream_without_length_is_413(client: TestClient, settings: Settings) -> None:
+    def chunks():  # chunked transfer: no Content-Length, so the limit must hold while streaming
+        for _ in range(settings.max_upload_bytes // 65536 + 2):
+            yield b"\0" * 65536
+
+    response = client.post(
+        "/v1/datasets", content=chunks(), headers={"content-type": "application/octet-stream"}
+    )
+    assert_problem(response, 413)
+    assert_nothing_stored(client, settings)
+
+
+def test_unknown_algorithm_is_422(client: TestClient, dataset: dict[str, Any]) -> None:
+    response = client.post("/v1/jobs", json={"dataset_id": dataset["id"], "algorithm": "nope"})
+    body = assert_problem(response, 422, "unknown algorithm")
+    assert body["errors"][0]["field"] == "algorithm"
+    assert client.get("/v1/jobs").json()["items"] == []
+
+
+def test_unknown_parameter_is_422_naming_it(client: TestClient, dataset: dict[str, Any]) -> None:
+    response = client.post(
+        "/v1/jobs",
+        json={"dataset_id": dataset["id"], "algorithm": "sleep", "params": {"bogus_knob": 1}},
+    )
+    body = assert_problem(response, 422)
+    assert body["errors"][0]["field"] == "params.bogus_knob"
+    assert client.get("/v1/jobs").json()["items"] == []
+
+
+def test_out_of_range_parameter_is_422(client: TestClient, dataset: dict[str, Any]) -> None:
+    response = client.post(
+        "/v1/jobs",
+        json={"dataset_id": dataset["id"], "algorithm": "sleep", "params": {"iterations": 0}},
+    )
+    body = assert_problem(response, 422)
+    assert body["errors"][0]["field"] == "params.iterations"
+    assert client.get("/v1/jobs").json()["items"] == []
+
+
+def test_iteration_limit_of_the_deployment(tmp_path: Path, settings: Settings) -> None:
+    from service.main import create_app
+
+    limited = settings.model_copy(update={"max_iterations": 5})
+    with TestClient(create_app(limited)) as client:
+        path = write_dx(tmp_path / "a.h5")
+        ds = upload(client, path).json()
+        response = client.post(
+            "/v1/jobs",
+            json={"dataset_id": ds["id"], "algorithm": "sleep", "params": {"iterations": 6}},
+        )
+        assert_problem(response, 422, "params.iterations")
+
+
+def test_unknown_dataset_is_422(client: TestClient) -> None:
+    response = client.post("/v1/jobs", json={"dataset_id": "ds_missing", "algorithm": "sleep"})
+    body = assert_problem(response, 422)
+    assert body["errors"][0]["field"] == "dataset_id"
+
+
+def test_registration_path_traversal_is_403(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    secret = write_dx(tmp_path / "outside.h5")
+    response = client.post("/v1/datasets", json={"path": f"{shared}/../outside.h5"})
+    assert_problem(response, 403, "outside the allowed roots")
+    assert secret.exists()
+    assert_nothing_stored(client, settings)
+
+
+def test_registration_symlink_escape_is_403(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    write_dx(tmp_path / "outside.h5")
+    os.symlink(tmp_path / "outside.h5", shared / "link.h5")
+    assert_problem(client.post("/v1/datasets", json={"path": str(shared / "link.h5")}), 403)
+    assert_nothing_stored(client, settings)
+
+
+def test_registration_inside_root_works_and_delete_keeps_file(
+    client: TestClient, tmp_path: Path
+) -> None:
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    path = write_dx(shared / "scan.h5")
+    response = client.post("/v1/datasets", json={"path": str(path)})
+    assert response.status_code == 201, response.text
+    ds = response.json()
+    assert ds["registered"] and ds["shape"] == [8, 1, 16]
+    import hashlib
+
+    assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert client.delete(f"/v1/datasets/{ds['id']}").status_code == 204
+    assert path.exists()
+
+
+@pytest.mark.parametrize("token", ["garbage", "eyJ4IjogMX0", "!!!"])
+def test_bad_page_token_is_400(client: TestClient, token: str) -> None:
+    body = assert_problem(client.get("/v1/jobs", params={"page_token": token}), 400)
+    assert body["errors"][0]["field"] == "page_token"
+
+
+def test_bad_state_filter_is_422(client: TestClient) -> None:
+    assert_problem(client.get("/v1/jobs", params={"state": "sleeping"}), 422, "state")
+
+
+def test_unknown_job_is_404_problem(client: TestClient) -> None:
+    assert_problem(client.get("/v1/jobs/job_nothere"), 404)
+    assert_problem(client.get("/v1/nothing"), 404)

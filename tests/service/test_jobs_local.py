@@ -1,0 +1,219 @@
+"""The job lifecycle on the local executor: run, artifacts, Range, idempotency, pages, cancel, failure, SSE."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+from svc_helpers import wait_state, write_dx
+
+from workers.settings import Settings
+
+
+def submit(
+    client: TestClient,
+    dataset_id: str,
+    algorithm: str = "sleep",
+    headers: Any = None,
+    **params: Any,
+) -> dict[str, Any]:
+    response = client.post(
+        "/v1/jobs",
+        json={"dataset_id": dataset_id, "algorithm": algorithm, "params": params},
+        headers=headers or {},
+    )
+    assert response.status_code == 202, response.text
+    return response.json()
+
+
+def test_api_process_never_imports_torch(tmp_path: Path) -> None:
+    code = (
+        "import sys\n"
+        "from fastapi.testclient import TestClient\n"
+        "from workers.settings import Settings\n"
+        "from service.main import create_app\n"
+        f"app = create_app(Settings(data_dir={str(tmp_path)!r}, _env_file=None))\n"
+        "with TestClient(app) as c:\n"
+        "    assert c.get('/v1/algorithms').status_code == 200\n"
+        "    c.get('/openapi.json')\n"
+        "print('torch' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_algorithms_publish_schemas(client: TestClient) -> None:
+    items = {a["name"]: a for a in client.get("/v1/algorithms").json()["items"]}
+    assert "sleep" in items
+    schema = items["sleep"]["params_schema"]
+    assert schema["properties"]["iterations"]["default"] == 3
+    assert schema.get("additionalProperties") is False
+
+
+def test_job_runs_and_serves_artifacts_with_range(
+    client: TestClient, dataset: dict[str, Any]
+) -> None:
+    job = submit(client, dataset["id"], iterations=2, seconds_per_iteration=0.05, output_bytes=5000)
+    assert job["state"] == "queued"
+    done = wait_state(client, job["id"], ("succeeded", "failed"))
+    assert done["state"] == "succeeded", done
+    assert done["progress"]["fraction"] == 1.0 and done["started"] and done["finished"]
+    names = {a["name"] for a in done["artifacts"]}
+    assert names == {"result.bin", "run.json"}
+    arts = {a["name"]: a for a in client.get(f"/v1/jobs/{job['id']}/artifacts").json()["items"]}
+    full = client.get(arts["result.bin"]["href"])
+    assert full.status_code == 200 and len(full.content) == 5000 == arts["result.bin"]["size"]
+    assert hashlib.sha256(full.content).hexdigest() == arts["result.bin"]["sha256"]
+    assert arts["result.bin"]["media_type"] == "application/octet-stream"
+    part = client.get(arts["result.bin"]["href"], headers={"Range": "bytes=100-199"})
+    assert part.status_code == 206 and part.content == full.content[100:200]
+    assert part.headers["content-range"] == "bytes 100-199/5000"
+    assert client.get(f"/v1/jobs/{job['id']}/artifacts/..%2Fx").status_code == 404
+    # Delete removes the record and the files.
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
+    assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
+
+
+def test_idempotency_key_returns_the_first_job(client: TestClient, dataset: dict[str, Any]) -> None:
+    first = submit(
+        client, dataset["id"], headers={"Idempotency-Key": "scan-42"}, seconds_per_iteration=0
+    )
+    again = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "params": {"seconds_per_iteration": 0},
+        },
+        headers={"Idempotency-Key": "scan-42"},
+    )
+    assert again.status_code == 202 and again.json()["id"] == first["id"]
+    assert again.headers.get("idempotent-replayed") == "true"
+    assert len(client.get("/v1/jobs").json()["items"]) == 1
+    wait_state(client, first["id"], ("succeeded",))
+
+
+def test_pagination_and_state_filter(client: TestClient, dataset: dict[str, Any]) -> None:
+    ids = [
+        submit(client, dataset["id"], seconds_per_iteration=0, iterations=1)["id"] for _ in range(5)
+    ]
+    for job_id in ids:
+        wait_state(client, job_id, ("succeeded",))
+    seen, token = [], None
+    while True:
+        params: dict[str, Any] = {"page_size": 2, "state": "succeeded"}
+        if token:
+            params["page_token"] = token
+        page = client.get("/v1/jobs", params=params).json()
+        seen += [j["id"] for j in page["items"]]
+        token = page["next_page_token"]
+        if not token:
+            break
+    assert sorted(seen) == sorted(ids) and len(seen) == 5
+    assert client.get("/v1/jobs", params={"state": "running"}).json()["items"] == []
+
+
+def test_cancel_running_job_within_two_seconds(client: TestClient, dataset: dict[str, Any]) -> None:
+    job = submit(client, dataset["id"], iterations=30, seconds_per_iteration=1.0)
+    wait_state(client, job["id"], ("running",), timeout=30)
+    time.sleep(1.2)  # inside an iteration
+    t0 = time.monotonic()
+    answer = client.post(f"/v1/jobs/{job['id']}/cancel")
+    assert answer.status_code == 202 and answer.json()["state"] in ("cancelling", "cancelled")
+    final = wait_state(client, job["id"], ("cancelled", "succeeded", "failed"), timeout=5)
+    assert final["state"] == "cancelled"
+    assert time.monotonic() - t0 <= 2.0
+    assert final["artifacts"] == []
+
+
+def test_cancel_queued_job_never_runs(client: TestClient, dataset: dict[str, Any]) -> None:
+    blocker = submit(client, dataset["id"], iterations=3, seconds_per_iteration=0.5)
+    queued = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
+    answer = client.post(f"/v1/jobs/{queued['id']}/cancel").json()
+    assert answer["state"] == "cancelled"
+    wait_state(client, blocker["id"], ("succeeded",))
+    time.sleep(0.3)
+    final = client.get(f"/v1/jobs/{queued['id']}").json()
+    assert final["state"] == "cancelled" and final["started"] is None and final["attempts"] == 0
+
+
+def test_failing_job_records_error_and_worker_stays_healthy(
+    client: TestClient, dataset: dict[str, Any]
+) -> None:
+    bad = submit(client, dataset["id"], algorithm="fail", message="boom at iteration 3")
+    failed = wait_state(client, bad["id"], ("failed", "succeeded"))
+    assert failed["state"] == "failed"
+    assert failed["error"] == {"type": "ValueError", "message": "boom at iteration 3"}
+    good = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
+    assert wait_state(client, good["id"], ("succeeded", "failed"))["state"] == "succeeded"
+
+
+def test_sse_events_resume_with_last_event_id(client: TestClient, dataset: dict[str, Any]) -> None:
+    job = submit(client, dataset["id"], iterations=3, seconds_per_iteration=0.05)
+    text = client.get(f"/v1/jobs/{job['id']}/events").text
+    events = [block for block in text.split("\n\n") if block.startswith("id: ")]
+    ids = [int(e.split("\n")[0][4:]) for e in events]
+    assert "event: state" in events[0] and '"succeeded"' in events[-1]
+    assert sum("event: progress" in e for e in events) == 3
+    resumed = client.get(
+        f"/v1/jobs/{job['id']}/events", headers={"Last-Event-ID": str(ids[1])}
+    ).text
+    resumed_ids = [int(b.split("\n")[0][4:]) for b in resumed.split("\n\n") if b.startswith("id: ")]
+    assert resumed_ids == ids[2:]
+
+
+def test_killed_local_worker_process_is_recovered(
+    client: TestClient, dataset: dict[str, Any], settings: Settings
+) -> None:
+    job = submit(client, dataset["id"], iterations=4, seconds_per_iteration=0.5)
+    wait_state(client, job["id"], ("running",), timeout=30)
+    run_json = None
+    # The pid of the pool process that holds the job: the lease owner is host:pid:thread.
+    from workers.store import Store
+
+    owner = Store(settings.store_url).get_job(job["id"]).lease_owner  # type: ignore[union-attr]
+    pid = int(owner.split(":")[1])
+    os.kill(pid, signal.SIGKILL)
+    final = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
+    assert final["state"] == "succeeded" and final["attempts"] == 2
+    run_json = client.get(f"/v1/jobs/{job['id']}/artifacts/run.json").json()
+    assert run_json["pid"] != pid
+
+
+def test_metrics_count_jobs(client: TestClient, dataset: dict[str, Any]) -> None:
+    job = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
+    wait_state(client, job["id"], ("succeeded",))
+    text = client.get("/metrics").text
+    assert 'tomoseg_jobs{state="succeeded"} 1' in text
+    assert "tomoseg_job_duration_seconds_count 1" in text
+    assert 'tomoseg_queue_depth{queue="local"}' in text
+    assert client.get("/readyz").json()["checks"] == {"database": "ok", "broker": "ok"}
+
+
+def test_restart_keeps_records_and_requeues(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+
+    path = write_dx(tmp_path / "a.h5")
+    with TestClient(create_app(settings)) as client:
+        with open(path, "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}).json()
+        done = submit(client, ds["id"], iterations=1, seconds_per_iteration=0)
+        wait_state(client, done["id"], ("succeeded",))
+        long = submit(client, ds["id"], iterations=3, seconds_per_iteration=0.5)
+        wait_state(client, long["id"], ("running",), timeout=30)
+    # The server stopped mid-job; the next start queues the job again and finishes it.
+    with TestClient(create_app(settings)) as client:
+        assert client.get(f"/v1/datasets/{ds['id']}").json()["sha256"] == ds["sha256"]
+        assert client.get(f"/v1/jobs/{done['id']}").json()["state"] == "succeeded"
+        assert (
+            wait_state(client, long["id"], ("succeeded", "failed"), timeout=60)["state"]
+            == "succeeded"
+        )
