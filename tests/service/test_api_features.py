@@ -1,0 +1,296 @@
+"""Auth and scopes, bind refusal, webhooks, resumable uploads (tus), retention, slab scale-out."""
+
+from __future__ import annotations
+
+import base64
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from svc_helpers import wait_state, write_dx
+
+from service.auth import hash_key
+from workers.settings import ApiKeySpec, Settings
+
+TUS = {"Tus-Resumable": "1.0.0"}
+
+
+def _keyed(settings: Settings) -> Settings:
+    keys = [
+        ApiKeySpec(name="reader", sha256=hash_key("k-read"), scopes=["read"]),
+        ApiKeySpec(name="beamline", sha256=hash_key("k-submit"), scopes=["read", "submit"]),
+        ApiKeySpec(name="ops", sha256=hash_key("k-admin"), scopes=["admin"]),
+    ]
+    return settings.model_copy(update={"api_keys": keys})
+
+
+def test_auth_scopes_401_403(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+
+    with TestClient(create_app(_keyed(settings))) as client:
+        missing = client.get("/v1/jobs")
+        assert (
+            missing.status_code == 401
+            and missing.headers["content-type"] == "application/problem+json"
+        )
+        assert missing.headers["www-authenticate"] == "Bearer"
+        assert client.get("/v1/jobs", headers={"Authorization": "Bearer wrong"}).status_code == 401
+        read = {"Authorization": "Bearer k-read"}
+        assert client.get("/v1/jobs", headers=read).status_code == 200
+        path = write_dx(tmp_path / "a.h5")
+        with open(path, "rb") as fh:
+            denied = client.post("/v1/datasets", files={"file": ("a.h5", fh)}, headers=read)
+        assert denied.status_code == 403 and "submit" in denied.json()["detail"]
+        submit = {"Authorization": "Bearer k-submit"}
+        with open(path, "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}, headers=submit).json()
+        # Records belong to their key: another non-admin key does not see them, admin does.
+        assert client.get(f"/v1/datasets/{ds['id']}", headers=read).status_code == 404
+        assert (
+            client.get(
+                f"/v1/datasets/{ds['id']}", headers={"Authorization": "Bearer k-admin"}
+            ).status_code
+            == 200
+        )
+        assert client.get("/healthz").status_code == 200  # probes stay open
+
+
+def test_public_bind_without_keys_refuses_to_start(settings: Settings) -> None:
+    from service.main import create_app
+
+    with pytest.raises(ValueError, match="refusing to bind"):
+        create_app(settings.model_copy(update={"host": "0.0.0.0"}))
+    create_app(_keyed(settings).model_copy(update={"host": "0.0.0.0"}))  # with keys it starts
+
+
+def test_active_job_limit_per_key_is_429(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+
+    with TestClient(
+        create_app(settings.model_copy(update={"max_active_jobs_per_key": 1}))
+    ) as client:
+        with open(write_dx(tmp_path / "a.h5"), "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}).json()
+        body = {
+            "dataset_id": ds["id"],
+            "algorithm": "sleep",
+            "params": {"iterations": 2, "seconds_per_iteration": 0.3},
+        }
+        first = client.post("/v1/jobs", json=body).json()
+        second = client.post("/v1/jobs", json=body)
+        assert (
+            second.status_code == 429
+            and second.headers["content-type"] == "application/problem+json"
+        )
+        wait_state(client, first["id"], ("succeeded",))
+
+
+class _Receiver(BaseHTTPRequestHandler):
+    received: list[tuple[dict[str, str], bytes]] = []
+    failures_left = 1
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's naming
+        body = self.rfile.read(int(self.headers["content-length"]))
+        if _Receiver.failures_left > 0:  # the first delivery fails: the sender must retry
+            _Receiver.failures_left -= 1
+            self.send_response(503)
+        else:
+            _Receiver.received.append(({k.lower(): v for k, v in self.headers.items()}, body))
+            self.send_response(204)
+        self.end_headers()
+
+    def log_message(self, *_: Any) -> None:
+        pass
+
+
+def test_webhook_signed_and_retried(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+    from workers.webhooks import verify
+
+    secret = "whsec_" + base64.b64encode(b"0123456789abcdef0123456789abcdef").decode()
+    server = HTTPServer(("127.0.0.1", 0), _Receiver)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_port}/hook"
+    configured = settings.model_copy(update={"webhook_secret": secret, "webhook_backoff_s": 0.1})
+    try:
+        with TestClient(create_app(configured)) as client:
+            with open(write_dx(tmp_path / "a.h5"), "rb") as fh:
+                ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}).json()
+            job = client.post(
+                "/v1/jobs",
+                json={
+                    "dataset_id": ds["id"],
+                    "algorithm": "sleep",
+                    "params": {"iterations": 1, "seconds_per_iteration": 0},
+                    "webhook_url": url,
+                },
+            ).json()
+            wait_state(client, job["id"], ("succeeded",))
+            import time
+
+            deadline = time.monotonic() + 10
+            while not _Receiver.received and time.monotonic() < deadline:
+                time.sleep(0.05)
+    finally:
+        server.shutdown()
+    headers, body = _Receiver.received[0]
+    assert verify(secret, headers, body)
+    assert not verify(secret, headers, body + b" ")
+    assert (
+        json.loads(body)["data"]["id"] == job["id"] and json.loads(body)["type"] == "job.succeeded"
+    )
+
+
+def test_tus_upload_interrupted_and_resumed(client: TestClient, tmp_path: Path) -> None:
+    path = write_dx(tmp_path / "scan.h5", shape=(16, 1, 64))
+    raw = path.read_bytes()
+    options = client.options("/v1/uploads")
+    assert (
+        options.headers["tus-version"] == "1.0.0" and "creation" in options.headers["tus-extension"]
+    )
+    meta = "filename " + base64.b64encode(b"scan.h5").decode()
+    created = client.post(
+        "/v1/uploads",
+        headers=dict(TUS, **{"Upload-Length": str(len(raw)), "Upload-Metadata": meta}),
+    )
+    assert created.status_code == 201
+    url = created.headers["location"]
+    half = len(raw) // 2
+    patch = dict(TUS, **{"Content-Type": "application/offset+octet-stream"})
+    first = client.patch(url, content=raw[:half], headers=dict(patch, **{"Upload-Offset": "0"}))
+    assert first.status_code == 204 and first.headers["upload-offset"] == str(half)
+    # The client "lost" the connection: it asks where to resume, a wrong offset is refused.
+    assert client.head(url, headers=TUS).headers["upload-offset"] == str(half)
+    assert (
+        client.patch(
+            url, content=raw[half:], headers=dict(patch, **{"Upload-Offset": "0"})
+        ).status_code
+        == 409
+    )
+    assert (
+        client.patch(
+            url, content=raw[half:], headers=dict(TUS, **{"Upload-Offset": str(half)})
+        ).status_code
+        == 415
+    )
+    last = client.patch(
+        url, content=raw[half:], headers=dict(patch, **{"Upload-Offset": str(half)})
+    )
+    assert last.status_code == 204, last.text
+    ds = client.get(f"/v1/datasets/{last.headers['tomoseg-dataset-id']}").json()
+    import hashlib
+
+    assert ds["sha256"] == hashlib.sha256(raw).hexdigest() and ds["shape"] == [16, 1, 64]
+    assert client.post("/v1/uploads", headers={"Upload-Length": "10"}).status_code == 412
+
+
+def test_tus_bad_final_file_is_422_and_not_stored(client: TestClient, settings: Settings) -> None:
+    raw = b"definitely not hdf5" * 10
+    url = client.post("/v1/uploads", headers=dict(TUS, **{"Upload-Length": str(len(raw))})).headers[
+        "location"
+    ]
+    last = client.patch(
+        url,
+        content=raw,
+        headers=dict(
+            TUS, **{"Upload-Offset": "0", "Content-Type": "application/offset+octet-stream"}
+        ),
+    )
+    assert last.status_code == 415
+    assert client.get("/v1/datasets").json()["items"] == []
+    assert list((settings.data_dir / "datasets").iterdir()) == []
+
+
+def test_retention_prunes_expired_artifacts(
+    client: TestClient, dataset: dict[str, Any], settings: Settings
+) -> None:
+    from datetime import timedelta
+
+    from workers.storage import Storage
+    from workers.store import JobRow, Store, utcnow
+    from workers.supervisor import prune_expired
+
+    job = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "params": {"iterations": 1, "seconds_per_iteration": 0},
+        },
+    ).json()
+    done = wait_state(client, job["id"], ("succeeded",))
+    assert done["expires"] is not None and done["artifacts"]
+    store = Store(settings.store_url)
+    assert prune_expired(store, Storage(settings.data_dir)) == 0
+    with store.session() as s:
+        row = s.get(JobRow, job["id"])
+        assert row is not None
+        row.expires = utcnow() - timedelta(seconds=1)
+    assert prune_expired(store, Storage(settings.data_dir)) == 1
+    after = client.get(f"/v1/jobs/{job['id']}").json()
+    assert (
+        after["state"] == "succeeded"
+        and after["artifacts"] == []
+        and "artifacts_pruned" in after["summary"]
+    )
+
+
+def test_slab_split_and_assembly(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+    from workers.slabs import split_rows
+
+    assert split_rows(10, 4) == [(0, 3), (3, 7), (7, 10)]
+    with pytest.raises(ValueError):
+        split_rows(0, 4)
+    with TestClient(
+        create_app(settings.model_copy(update={"slab_rows": 3, "local_workers": 2}))
+    ) as client:
+        with open(write_dx(tmp_path / "vol.h5", shape=(6, 8, 12)), "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("vol.h5", fh)}).json()
+        assert ds["geometry"]["type"] == "parallel3d"
+        job = client.post(
+            "/v1/jobs",
+            json={
+                "dataset_id": ds["id"],
+                "algorithm": "sleep",
+                "params": {"iterations": 1, "seconds_per_iteration": 0},
+            },
+        ).json()
+        assert job["slabs"] == 3
+        done = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
+        assert done["state"] == "succeeded", done
+        assert done["progress"]["iterations"] == 3 and done["progress"]["iteration"] == 3
+        names = sorted(a["name"] for a in done["artifacts"])
+        assert names == ["slab00000_run.json", "slab00003_run.json", "slab00005_run.json"]
+        rows = [client.get(f"/v1/jobs/{job['id']}/artifacts/{n}").json()["rows"] for n in names]
+        assert rows == [[0, 3], [3, 5], [5, 8]]
+        assert len(client.get("/v1/jobs").json()["items"]) == 1  # slab children are not listed
+
+
+def test_slab_assembly_stacks_volumes(settings: Settings) -> None:
+    from workers.slabs import assemble
+    from workers.storage import Storage
+    from workers.store import JobRow
+
+    storage = Storage(settings.data_dir)
+    children = []
+    for i, (lo, hi) in enumerate([(0, 2), (2, 5)]):
+        folder = storage.job_dir("job_p") / ".slabs" / f"slab_{i}"
+        folder.mkdir(parents=True)
+        with h5py.File(folder / "volume.h5", "w") as fh:
+            dset = fh.create_dataset("volume", data=np.full((hi - lo, 4, 4), float(i), np.float32))
+            dset.attrs["algorithm"] = "fbp"
+        children.append(JobRow(id=f"slab_{i}", rows_lo=lo, rows_hi=hi))
+    summary = assemble(storage, "job_p", children[::-1])
+    assert summary["shape"] == [5, 4, 4]
+    with h5py.File(storage.job_dir("job_p") / "volume.h5") as fh:
+        vol = fh["volume"][()]
+        assert fh["volume"].attrs["algorithm"] == "fbp"
+    assert vol[:2].max() == 0 and vol[2:].min() == 1
+    assert not (storage.job_dir("job_p") / ".slabs").exists()
