@@ -1,0 +1,602 @@
+"""Reading input datasets (contract §2): APS Data Exchange, NeXus NXtomo, spectral Data Exchange, .npy + JSON.
+
+``load_dataset`` returns line integrals as float32 with the geometry that goes with them:
+
+- Data Exchange: ``/exchange/data`` (angles, rows, cols), ``/exchange/theta`` in degrees. With
+  ``/exchange/data_white`` and ``/exchange/data_dark`` the data are raw intensities and get
+  flat/dark correction and -log. Spectral: (bins, angles, rows, cols) + ``/exchange/energy_kev``.
+- NXtomo: ``data``, ``rotation_angle`` and ``image_key`` under any NXtomo entry (paths can be
+  overridden); key 0 frames are projections, 1 flats, 2 darks, 3 (invalid) and -1 (alignment)
+  are ignored.
+- ``.npy`` with the geometry JSON beside it (``X.json`` or ``X.geometry.json``).
+
+Geometry precedence: the ``geometry`` argument (the request / command line) > ``/tomoseg/geometry``
+in the file > a default ``parallel2d`` (rows == 1) or ``parallel3d`` with the file's angles, unit
+spacing and a centred axis. ``center_offset: "auto"`` is estimated (``meta["center_offset_used"]``).
+
+Reads are lazy: only the requested ``rows`` slab (and, for NXtomo, the frames with key 0) is read
+with h5py slicing. Every problem raises ``DatasetError`` naming it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import h5py
+import numpy as np
+
+from algorithms.geometry import Geometry, Parallel3D, VolumeGrid
+from algorithms.geometry_schema import GeometrySpec, geometry_to_json, parse_geometry
+
+PathLike = str | os.PathLike[str]
+DatasetKind = Literal["projections", "spectral"]
+
+DEFAULT_MAX_BYTES = 8 * 1024**3
+MAX_BYTES_ENV = "TOMOSEG_MAX_DATASET_BYTES"
+SUPPORTED_KINDS = "fiu"  # float, signed and unsigned integers (numpy dtype.kind)
+NXTOMO_DEFAULT_PATHS = {
+    "data": ("data/data", "instrument/detector/data"),
+    "rotation_angle": ("data/rotation_angle", "sample/rotation_angle"),
+    "image_key": ("data/image_key", "instrument/detector/image_key"),
+}
+
+
+class DatasetError(ValueError):
+    """A dataset cannot be used; the message names the problem (and the dataset path inside the file)."""
+
+
+@dataclass
+class Dataset:
+    """Line integrals and their geometry.
+
+    ``data``: float32, (angles, det) for 2D geometries, (angles, rows, cols) for 3D ones, with a
+    leading bins axis when ``kind == "spectral"``. With a ``rows`` slab, ``data`` holds only those
+    detector rows and ``geometry`` is the slab's (det_rows and the volume's z cut to the slab).
+    ``geometry_json``: the geometry actually used (centre offset resolved).
+    ``meta``: ``format``, ``path``, ``geometry_source`` (request/file/default), ``rows``,
+    ``center_offset_used``, ``preprocessed`` (flat/dark + -log applied), ``full_shape``.
+    """
+
+    data: np.ndarray
+    geometry: Geometry
+    geometry_json: dict[str, Any]
+    kind: DatasetKind = "projections"
+    energies_kev: np.ndarray | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def max_dataset_bytes() -> int:
+    """The size bound for one read: ``TOMOSEG_MAX_DATASET_BYTES`` or 8 GiB."""
+    raw = os.environ.get(MAX_BYTES_ENV)
+    if raw is None:
+        return DEFAULT_MAX_BYTES
+    try:
+        return int(float(raw))
+    except ValueError:
+        raise DatasetError(f"{MAX_BYTES_ENV}={raw!r} is not a number of bytes") from None
+
+
+# ----------------------------------------------------------------------------- low-level source
+@dataclass
+class _Source:
+    """Where the projections are inside a file, before anything large is read."""
+
+    format: str
+    data: Any  # h5py.Dataset or np.memmap, layout (…, angles, rows, cols) (+ bins first)
+    data_name: str
+    angles_deg: np.ndarray | None
+    geometry_in_file: dict[str, Any] | None
+    white: Any = None
+    dark: Any = None
+    frame_index: np.ndarray | None = None  # NXtomo: frames with image_key 0
+    energies_kev: np.ndarray | None = None
+    file: h5py.File | None = None
+
+
+def _check_dtype(dtype: np.dtype, name: str) -> None:
+    if dtype.kind not in SUPPORTED_KINDS or dtype.itemsize > 8:
+        raise DatasetError(f"{name} has unsupported dtype {dtype}; expected float or integer data")
+
+
+def _read_geometry_attr(f: h5py.File) -> dict[str, Any] | None:
+    if "tomoseg/geometry" not in f:
+        return None
+    raw = f["tomoseg/geometry"][()]
+    if isinstance(raw, bytes):
+        raw = raw.decode()
+    try:
+        parsed = json.loads(str(raw))
+    except json.JSONDecodeError as exc:
+        raise DatasetError(f"/tomoseg/geometry is not valid JSON: {exc}") from None
+    if not isinstance(parsed, dict):
+        raise DatasetError("/tomoseg/geometry must hold a JSON object")
+    return parsed
+
+
+def _open_hdf5(path: Path) -> h5py.File:
+    try:
+        is_h5 = h5py.is_hdf5(path)
+    except OSError as exc:
+        raise DatasetError(f"cannot read {path.name}: {exc}") from None
+    if not is_h5:
+        raise DatasetError(f"{path.name} is not an HDF5 file (nor a .npy array)")
+    try:
+        return h5py.File(path, "r")
+    except OSError as exc:
+        raise DatasetError(f"{path.name} is a truncated or corrupt HDF5 file ({exc})") from None
+
+
+def _find_nxtomo_entry(f: h5py.File) -> h5py.Group | None:
+    found: list[h5py.Group] = []
+
+    def visit(name: str, obj: Any) -> None:
+        if not isinstance(obj, h5py.Group) or found:
+            return
+        definition = obj.get("definition")
+        text = ""
+        if isinstance(definition, h5py.Dataset):
+            raw = definition[()]
+            text = raw.decode() if isinstance(raw, bytes) else str(raw)
+        nx_class = obj.attrs.get("NX_class", b"")
+        nx_class = nx_class.decode() if isinstance(nx_class, bytes) else str(nx_class)
+        if text.strip() == "NXtomo" or nx_class == "NXtomo":
+            found.append(obj)
+
+    f.visititems(visit)
+    return found[0] if found else None
+
+
+def _nx_get(entry: h5py.Group, key: str, overrides: dict[str, str] | None) -> Any:
+    candidates = (overrides[key],) if overrides and key in overrides else NXTOMO_DEFAULT_PATHS[key]
+    for rel in candidates:
+        target = entry.file.get(rel) if rel.startswith("/") else entry.get(rel)
+        if isinstance(target, h5py.Dataset):
+            return target
+    raise DatasetError(
+        f"NXtomo entry {entry.name} has no {key} (looked at {', '.join(candidates)})"
+    )
+
+
+def _open_source(path: Path, nxtomo_paths: dict[str, str] | None = None) -> _Source:
+    if not path.exists():
+        raise DatasetError(f"{path} does not exist")
+    if path.suffix == ".npy":
+        return _open_npy(path)
+    f = _open_hdf5(path)
+    try:
+        geometry_in_file = _read_geometry_attr(f)
+        if "exchange/data" in f:
+            return _open_exchange(f, geometry_in_file)
+        entry = _find_nxtomo_entry(f)
+        if entry is not None or nxtomo_paths:
+            return _open_nxtomo(f, entry, geometry_in_file, nxtomo_paths)
+        raise DatasetError(
+            f"{path.name} has no /exchange/data and no NXtomo entry: missing dataset"
+        )
+    except DatasetError:
+        f.close()
+        raise
+    except (OSError, KeyError, RuntimeError) as exc:
+        f.close()
+        raise DatasetError(f"{path.name} is a truncated or corrupt HDF5 file ({exc})") from None
+
+
+def _open_npy(path: Path) -> _Source:
+    try:
+        arr = np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise DatasetError(f"{path.name} is not a readable .npy array ({exc})") from None
+    geometry = None
+    for side in (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json")):
+        if side.exists():
+            try:
+                geometry = json.loads(side.read_text(encoding="utf-8"))
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+                raise DatasetError(f"{side.name} is not valid JSON: {exc}") from None
+            break
+    data = arr
+    if arr.ndim == 2:
+        data = arr[:, None, :]  # (angles, det) -> (angles, 1, det), a view of the memmap
+    elif arr.ndim == 3 and geometry and str(geometry.get("type", "")).endswith("2d"):
+        data = arr[:, :, None, :]  # spectral 2D sinograms (bins, angles, det)
+    return _Source("npy", data, path.name, None, geometry)
+
+
+def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _Source:
+    data = f["exchange/data"]
+    if not isinstance(data, h5py.Dataset):
+        raise DatasetError("/exchange/data is not a dataset")
+    theta = None
+    if "exchange/theta" in f:
+        theta = np.asarray(f["exchange/theta"][()], dtype=np.float64).ravel()
+    energies = None
+    if "exchange/energy_kev" in f:
+        energies = np.asarray(f["exchange/energy_kev"][()], dtype=np.float64).ravel()
+    white = f.get("exchange/data_white")
+    dark = f.get("exchange/data_dark")
+    if (white is None) != (dark is None):
+        missing = "data_dark" if dark is None else "data_white"
+        raise DatasetError(f"/exchange/{missing} is missing (raw data need both flats and darks)")
+    return _Source(
+        "spectral" if (energies is not None or data.ndim == 4) else "dxchange",
+        data,
+        "/exchange/data",
+        theta,
+        geometry_in_file,
+        white=white,
+        dark=dark,
+        energies_kev=energies,
+        file=f,
+    )
+
+
+def _open_nxtomo(
+    f: h5py.File,
+    entry: h5py.Group | None,
+    geometry_in_file: dict[str, Any] | None,
+    overrides: dict[str, str] | None,
+) -> _Source:
+    root = entry if entry is not None else f["/"]
+    data = _nx_get(root, "data", overrides)
+    angles_ds = _nx_get(root, "rotation_angle", overrides)
+    keys_ds = _nx_get(root, "image_key", overrides)
+    keys = np.asarray(keys_ds[()]).astype(np.int64).ravel()
+    angles = np.asarray(angles_ds[()], dtype=np.float64).ravel()
+    units = angles_ds.attrs.get("units", b"degree")
+    units = units.decode() if isinstance(units, bytes) else str(units)
+    if units.lower().startswith("rad"):
+        angles = np.rad2deg(angles)
+    if data.ndim != 3:
+        raise DatasetError(
+            f"NXtomo {data.name} must be (frames, rows, cols), got shape {data.shape}"
+        )
+    if len(keys) != data.shape[0] or len(angles) != data.shape[0]:
+        raise DatasetError(
+            f"NXtomo {data.name} has {data.shape[0]} frames but image_key has {len(keys)} and "
+            f"rotation_angle {len(angles)}"
+        )
+    proj = np.nonzero(keys == 0)[0]
+    flats = np.nonzero(keys == 1)[0]
+    darks = np.nonzero(keys == 2)[0]
+    if (len(flats) == 0) != (len(darks) == 0):
+        raise DatasetError("NXtomo file has flats without darks or darks without flats")
+    return _Source(
+        "nxtomo",
+        data,
+        data.name,
+        angles[proj],
+        geometry_in_file,
+        white=("frames", flats) if len(flats) else None,
+        dark=("frames", darks) if len(darks) else None,
+        frame_index=proj,
+        file=f,
+    )
+
+
+# ----------------------------------------------------------------------------- geometry
+def _frames_shape(src: _Source) -> tuple[int, ...]:
+    """(…bins, angles, rows, cols) of the projections (NXtomo: key-0 frames only)."""
+    shape = tuple(int(n) for n in src.data.shape)
+    if src.frame_index is not None:
+        shape = (len(src.frame_index), *shape[1:])
+    return shape
+
+
+def _spec_from(geometry: dict[str, Any] | str | GeometrySpec, where: str) -> GeometrySpec:
+    if isinstance(geometry, GeometrySpec):
+        return geometry
+    try:
+        return parse_geometry(geometry)
+    except (ValueError, TypeError) as exc:
+        first = str(exc).strip().splitlines()
+        detail = "; ".join(line.strip() for line in first[:3])
+        raise DatasetError(f"invalid geometry ({where}): {detail}") from None
+
+
+def _default_spec(src: _Source, shape: tuple[int, ...]) -> GeometrySpec:
+    if src.angles_deg is None:
+        raise DatasetError(
+            f"missing dataset /exchange/theta (angles) and no geometry given for {src.data_name}"
+        )
+    rows, cols = shape[-2], shape[-1]
+    body: dict[str, Any] = {"version": 1, "angles_deg": [float(a) for a in src.angles_deg]}
+    if rows == 1:
+        body.update(type="parallel2d", detector={"count": cols, "spacing": 1.0})
+    else:
+        body.update(type="parallel3d", detector={"rows": rows, "cols": cols, "spacing": [1.0, 1.0]})
+    return _spec_from(body, "default from the file's angles")
+
+
+def _select_spec(
+    src: _Source, shape: tuple[int, ...], geometry: dict[str, Any] | str | GeometrySpec | None
+) -> tuple[GeometrySpec, str]:
+    if geometry is not None:
+        return _spec_from(geometry, "given with the request"), "request"
+    if src.geometry_in_file is not None:
+        return _spec_from(src.geometry_in_file, "/tomoseg/geometry in the file"), "file"
+    if src.format == "npy":
+        raise DatasetError(f"{src.data_name} needs its geometry JSON beside it (X.json)")
+    return _default_spec(src, shape), "default"
+
+
+def _check_shape(spec: GeometrySpec, shape: tuple[int, ...], src: _Source) -> None:
+    n_angles, rows, cols = shape[-3:]
+    if n_angles == 0:
+        raise DatasetError(f"{src.data_name} holds no projections: empty angle list")
+    expected = spec.data_shape
+    got = (n_angles, cols) if len(expected) == 2 else (n_angles, rows, cols)
+    if len(expected) == 2 and rows != 1:
+        raise DatasetError(
+            f"{src.data_name} has {rows} detector rows but the geometry is {spec.type} (needs 1)"
+        )
+    if tuple(expected) != got:
+        raise DatasetError(
+            f"{src.data_name} shape {shape} disagrees with the {spec.type} geometry, "
+            f"which expects (angles, {'rows, cols' if len(expected) == 3 else 'det'}) = {expected}"
+        )
+    if src.angles_deg is not None and len(src.angles_deg) != n_angles:
+        raise DatasetError(
+            f"{src.data_name} has {n_angles} projections but {len(src.angles_deg)} angles"
+        )
+
+
+# ----------------------------------------------------------------------------- reading
+def _read_frames(src: _Source, rows: tuple[int, int] | None) -> np.ndarray:
+    """The projections (…bins, angles, rows, cols) restricted to ``rows``, as stored (dtype kept)."""
+    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
+    if src.frame_index is not None:
+        idx = src.frame_index
+        if len(idx) and np.all(np.diff(idx) == 1):  # contiguous: one slice
+            return np.asarray(src.data[int(idx[0]) : int(idx[-1]) + 1, r0:r1, :])
+        return np.asarray(src.data[idx.tolist(), r0:r1, :]) if len(idx) else np.zeros((0,))
+    return np.asarray(src.data[..., r0:r1, :])
+
+
+def _read_field(src: _Source, which: str, rows: tuple[int, int] | None) -> np.ndarray | None:
+    """Mean flat or dark field over its frames, (…bins, rows, cols) float64."""
+    ref = src.white if which == "white" else src.dark
+    if ref is None:
+        return None
+    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
+    if isinstance(ref, tuple):  # NXtomo frame indices
+        arr = np.asarray(src.data[ref[1].tolist(), r0:r1, :], dtype=np.float64)
+        return arr.mean(axis=0)
+    arr = np.asarray(ref[..., r0:r1, :], dtype=np.float64)
+    if arr.ndim == src.data.ndim - 1:  # a single frame without a frames axis
+        return arr
+    return arr.mean(axis=-3)
+
+
+def _flat_dark_log(raw: np.ndarray, white: np.ndarray, dark: np.ndarray) -> np.ndarray:
+    """-log((I - D) / (F - D)), with non-positive values clipped (projector team's routine if present)."""
+    try:
+        from algorithms import preprocessing  # type: ignore[attr-defined]
+    except ImportError:
+        preprocessing = None
+    fn = getattr(preprocessing, "flat_dark_log", None) if preprocessing is not None else None
+    if fn is not None:
+        return np.asarray(fn(raw, white, dark), dtype=np.float32)
+    eps = 1e-6
+    num = raw.astype(np.float64) - dark[..., None, :, :]
+    den = np.clip(white - dark, eps, None)[..., None, :, :]
+    return (-np.log(np.clip(num / den, eps, None))).astype(np.float32)
+
+
+def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> float:
+    """Centre-of-rotation offset (detector pixels) by the projector team's estimator, else a
+    sinusoid fit of the projections' centres of mass (exact for parallel-beam line integrals:
+    com(theta) = c + a cos(theta) + b sin(theta))."""
+    try:
+        from algorithms import preprocessing  # type: ignore[attr-defined]
+    except ImportError:
+        preprocessing = None
+    fn = getattr(preprocessing, "estimate_center_offset", None) if preprocessing else None
+    if fn is not None:
+        return float(fn(data, geometry))
+    sino = data if data.ndim == 2 else data[:, data.shape[1] // 2, :]
+    sino = np.clip(np.asarray(sino, dtype=np.float64), 0.0, None)
+    mass = sino.sum(axis=1)
+    keep = mass > 1e-9 * max(float(mass.max(initial=0.0)), 1e-300)
+    if keep.sum() < 3:
+        raise DatasetError("cannot estimate the centre of rotation: the projections are empty")
+    u = np.arange(sino.shape[1]) - (sino.shape[1] - 1) / 2.0
+    com = (sino[keep] @ u) / mass[keep]
+    t = geometry.angles_array()[keep]
+    design = np.column_stack([np.ones_like(t), np.cos(t), np.sin(t)])
+    coef, *_ = np.linalg.lstsq(design, com, rcond=None)
+    return float(coef[0])
+
+
+def _slab_geometry(geometry: Geometry, rows: tuple[int, int]) -> Geometry:
+    """A parallel3d geometry cut to detector rows [r0, r1) and the matching volume slices."""
+    if not isinstance(geometry, Parallel3D):
+        raise DatasetError(f"a rows slab needs a parallel3d geometry, not {geometry.type}")
+    r0, r1 = rows
+    vol = geometry.volume
+    if vol.shape[0] != geometry.det_rows or not math.isclose(
+        vol.voxel_size[0], geometry.det_spacing[0]
+    ):
+        raise DatasetError(
+            "a rows slab needs one volume slice per detector row (volume z == detector rows)"
+        )
+    slab_vol = VolumeGrid(shape=(r1 - r0, *vol.shape[1:]), voxel_size=vol.voxel_size)
+    return replace(geometry, det_rows=r1 - r0, volume=slab_vol)
+
+
+def _validate_rows(rows: tuple[int, int] | None, n_rows: int) -> tuple[int, int] | None:
+    if rows is None:
+        return None
+    r0, r1 = (int(rows[0]), int(rows[1]))
+    if not 0 <= r0 < r1 <= n_rows:
+        raise DatasetError(f"rows slab {rows} lies outside the detector's 0..{n_rows}")
+    return (r0, r1)
+
+
+def load_dataset(
+    path: PathLike,
+    geometry: dict[str, Any] | str | GeometrySpec | None = None,
+    rows: tuple[int, int] | None = None,
+    nxtomo_paths: dict[str, str] | None = None,
+    max_bytes: int | None = None,
+    center_offset: float | None = None,
+) -> Dataset:
+    """Read ``path`` (format detected) into float32 line integrals and a geometry.
+
+    ``geometry`` overrides the file's; ``rows`` = (start, stop) reads a slab of detector rows of a
+    parallel3d dataset; ``nxtomo_paths`` overrides where NXtomo keeps ``data``,
+    ``rotation_angle`` and ``image_key`` (relative to the entry, or absolute); ``max_bytes``
+    bounds the bytes read (default ``TOMOSEG_MAX_DATASET_BYTES`` or 8 GiB); ``center_offset``
+    replaces an ``"auto"`` estimate (e.g. a value already estimated on the full dataset).
+    """
+    p = Path(path)
+    src = _open_source(p, nxtomo_paths)
+    try:
+        return _load(src, p, geometry, rows, max_bytes, center_offset)
+    except (OSError, KeyError, RuntimeError) as exc:
+        raise DatasetError(f"{p.name} is a truncated or corrupt HDF5 file ({exc})") from None
+    finally:
+        if src.file is not None:
+            src.file.close()
+
+
+def _load(
+    src: _Source,
+    path: Path,
+    geometry: dict[str, Any] | str | GeometrySpec | None,
+    rows: tuple[int, int] | None,
+    max_bytes: int | None,
+    center_offset: float | None,
+) -> Dataset:
+    _check_dtype(np.dtype(src.data.dtype), src.data_name)
+    shape = _frames_shape(src)
+    spectral = len(shape) == 4
+    if len(shape) not in (3, 4):
+        raise DatasetError(
+            f"{src.data_name} must be (angles, rows, cols) or (bins, angles, rows, cols), got {shape}"
+        )
+    if spectral and src.energies_kev is not None and len(src.energies_kev) != shape[0]:
+        raise DatasetError(
+            f"/exchange/energy_kev has {len(src.energies_kev)} bins but the data have {shape[0]}"
+        )
+    spec, source_of_geometry = _select_spec(src, shape, geometry)
+    _check_shape(spec, shape, src)
+    slab = _validate_rows(rows, shape[-2])
+    if slab is not None and spec.type != "parallel3d":
+        raise DatasetError(f"a rows slab needs a parallel3d geometry, not {spec.type}")
+    read_rows = slab or (0, shape[-2])
+    nbytes = int(np.prod(shape[:-2])) * (read_rows[1] - read_rows[0]) * shape[-1]
+    nbytes *= max(4, np.dtype(src.data.dtype).itemsize)
+    bound = max_dataset_bytes() if max_bytes is None else int(max_bytes)
+    if nbytes > bound:
+        raise DatasetError(
+            f"{src.data_name} is too large: {nbytes / 1e9:.2f} GB to read, the bound is "
+            f"{bound / 1e9:.2f} GB (read a rows slab or raise {MAX_BYTES_ENV})"
+        )
+    raw = _read_frames(src, slab)
+    white, dark = _read_field(src, "white", slab), _read_field(src, "dark", slab)
+    if white is not None and dark is not None:
+        if white.shape != raw.shape[:-3] + raw.shape[-2:] or dark.shape != white.shape:
+            raise DatasetError(
+                f"flat/dark fields of shape {white.shape}/{dark.shape} do not match frames "
+                f"{raw.shape[-2:]}"
+            )
+        data = _flat_dark_log(raw, white, dark)
+        preprocessed = True
+    else:
+        data = raw.astype(np.float32, copy=False)
+        preprocessed = False
+    if not np.all(np.isfinite(data)):
+        bad = int(np.size(data) - np.count_nonzero(np.isfinite(data)))
+        raise DatasetError(f"{src.data_name} contains {bad} NaN or Inf values")
+    if spec.type in ("parallel2d", "fan2d"):
+        data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
+    offset_used: float | None = None
+    if spec.needs_center_estimate:
+        offset_used = (
+            float(center_offset)
+            if center_offset is not None
+            else _estimate_center_offset(data[0] if spectral else data, spec.to_geometry(0.0))
+        )
+    geo = spec.to_geometry(center_offset=offset_used)
+    full_json = geometry_to_json(geo)
+    if slab is not None:
+        geo = _slab_geometry(geo, slab)
+    return Dataset(
+        data=np.ascontiguousarray(data, dtype=np.float32),
+        geometry=geo,
+        geometry_json=geometry_to_json(geo),
+        kind="spectral" if spectral else "projections",
+        energies_kev=src.energies_kev,
+        meta={
+            "format": src.format,
+            "path": str(path),
+            "geometry_source": source_of_geometry,
+            "rows": list(slab) if slab else None,
+            "center_offset_used": geo.center_offset,
+            "center_offset_estimated": offset_used is not None and center_offset is None,
+            "preprocessed": preprocessed,
+            "full_shape": list(shape),
+            "full_geometry_json": full_json,
+        },
+    )
+
+
+def inspect_dataset(
+    path: PathLike,
+    geometry: dict[str, Any] | str | GeometrySpec | None = None,
+    nxtomo_paths: dict[str, str] | None = None,
+    max_bytes: int | None = None,
+) -> dict[str, Any]:
+    """Cheap validation without reading the data: ``{format, shape, dtype, geometry, kind}``.
+
+    Checks the format, the datasets, dtype, shape against the geometry, the angle list, the size
+    bound, and NaN/Inf in the first, middle and last projection (the full check happens at load).
+    ``geometry`` is the JSON that will be used (``"auto"`` left unresolved).
+    """
+    p = Path(path)
+    src = _open_source(p, nxtomo_paths)
+    try:
+        _check_dtype(np.dtype(src.data.dtype), src.data_name)
+        shape = _frames_shape(src)
+        if len(shape) not in (3, 4):
+            raise DatasetError(f"{src.data_name} must be (angles, rows, cols), got {shape}")
+        spec, source_of_geometry = _select_spec(src, shape, geometry)
+        _check_shape(spec, shape, src)
+        nbytes = int(np.prod(shape)) * max(4, np.dtype(src.data.dtype).itemsize)
+        bound = max_dataset_bytes() if max_bytes is None else int(max_bytes)
+        if nbytes > bound:
+            raise DatasetError(
+                f"{src.data_name} is too large: {nbytes / 1e9:.2f} GB, the bound is {bound / 1e9:.2f} GB"
+            )
+        n = shape[-3]
+        for k in sorted({0, n // 2, n - 1}):
+            frame_no = int(src.frame_index[k]) if src.frame_index is not None else k
+            frame = (
+                np.asarray(src.data[..., frame_no, :, :])
+                if len(shape) == 4
+                else np.asarray(src.data[frame_no])
+            )
+            if not np.all(np.isfinite(frame)):
+                raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
+        out_shape = list(shape)
+        if spec.type in ("parallel2d", "fan2d"):
+            out_shape = [*shape[:-2], shape[-1]]
+        return {
+            "format": src.format,
+            "shape": out_shape,
+            "dtype": str(np.dtype(src.data.dtype)),
+            "geometry": spec.model_dump(mode="json", exclude_none=True),
+            "geometry_source": source_of_geometry,
+            "kind": "spectral" if len(shape) == 4 else "projections",
+            "raw": src.white is not None,
+        }
+    except (OSError, KeyError, RuntimeError) as exc:
+        raise DatasetError(f"{p.name} is a truncated or corrupt HDF5 file ({exc})") from None
+    finally:
+        if src.file is not None:
+            src.file.close()
