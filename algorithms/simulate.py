@@ -117,7 +117,7 @@ class SimulatedData:
 
 # ----------------------------------------------------------------------------- geometries
 def default_geometry(
-    kind: GeometryKind = "parallel2d",
+    kind: GeometryKind | str = "parallel2d",
     size: int = 128,
     angles: int | None = None,
     arc_deg: float | None = None,
