@@ -203,3 +203,50 @@ def reconstruct_2d(
             astra.algorithm.delete(aid)
             astra.data2d.delete([sid, rid])
     return out
+
+
+class Session2D:
+    """ASTRA 2D CPU forward/back projection with its data objects allocated once (for timing).
+
+    ``fp(image)`` and ``bp(sinogram)`` store the input, run ASTRA's ``FP`` / ``BP`` algorithm and
+    return a copy of the result; call ``close()`` (or use ``with``) to free the ASTRA objects.
+    """
+
+    def __init__(self, geometry: Parallel2D | Fan2D, projector: str | None = None) -> None:
+        self._astra = astra = load_astra()
+        kind = projector or PROJECTORS_2D[geometry.type][0]
+        self._pid = astra.create_projector(
+            kind, projection_geometry(geometry), volume_geometry(geometry.volume)
+        )
+        self._vid = astra.data2d.create("-vol", volume_geometry(geometry.volume), 0.0)
+        self._sid = astra.data2d.create("-sino", projection_geometry(geometry), 0.0)
+        self._algorithms = {}
+        for name, key in (("FP", "VolumeDataId"), ("BP", "ReconstructionDataId")):
+            cfg = astra.astra_dict(name)
+            cfg["ProjectorId"] = self._pid
+            cfg["ProjectionDataId"] = self._sid
+            cfg[key] = self._vid
+            self._algorithms[name] = astra.algorithm.create(cfg)
+
+    def fp(self, image: np.ndarray) -> np.ndarray:
+        self._astra.data2d.store(self._vid, np.ascontiguousarray(image, np.float32))
+        self._astra.algorithm.run(self._algorithms["FP"])
+        return np.array(self._astra.data2d.get_shared(self._sid))
+
+    def bp(self, sinogram: np.ndarray) -> np.ndarray:
+        self._astra.data2d.store(self._sid, np.ascontiguousarray(sinogram, np.float32))
+        self._astra.algorithm.run(self._algorithms["BP"])
+        return np.array(self._astra.data2d.get_shared(self._vid))
+
+    def close(self) -> None:
+        for aid in self._algorithms.values():
+            self._astra.algorithm.delete(aid)
+        self._astra.data2d.delete([self._vid, self._sid])
+        self._astra.projector.delete(self._pid)
+        self._algorithms = {}
+
+    def __enter__(self) -> Session2D:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,220 @@
+"""Pre-processing of raw projections: flat/dark correction, -log, zinger removal, centre of rotation.
+
+Arrays are numpy, projections laid out ``(angles, detector)`` or ``(angles, rows, cols)``.
+``estimate_center_offset`` returns the offset of the rotation axis from the detector centre in
+detector pixels, positive towards increasing column index (contract §1), i.e. the axis projects
+onto column (n - 1)/2 + offset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import ndimage
+
+from algorithms.geometry import Geometry, Parallel2D, Parallel3D
+
+
+def _reference(frames: np.ndarray | None, frame_shape: tuple[int, ...], name: str) -> np.ndarray:
+    """A single flat or dark frame: the median of a stack (k, *frame) or the frame itself."""
+    if frames is None:
+        return np.zeros(frame_shape, dtype=np.float64)
+    arr = np.asarray(frames, dtype=np.float64)
+    if arr.shape == frame_shape:
+        return arr
+    if arr.ndim == len(frame_shape) + 1 and arr.shape[1:] == frame_shape:
+        return np.median(arr, axis=0)
+    raise ValueError(f"{name} has shape {arr.shape}; expected {frame_shape} or (k, *{frame_shape})")
+
+
+def flat_dark_correct(
+    data: np.ndarray,
+    flat: np.ndarray,
+    dark: np.ndarray | None = None,
+    min_denominator: float = 1e-6,
+) -> np.ndarray:
+    """Transmission (data - dark) / (flat - dark), float32, same shape as ``data``.
+
+    ``flat`` / ``dark``: one frame shaped like a projection, or a stack of them (median taken).
+    Pixels where flat <= dark get the denominator ``min_denominator`` (dead pixels stay finite).
+    """
+    raw = np.asarray(data, dtype=np.float64)
+    if raw.ndim < 2:
+        raise ValueError(f"projections need shape (angles, detector[, cols]), got {raw.shape}")
+    frame = raw.shape[1:]
+    flat_frame = _reference(flat, frame, "flat")
+    dark_frame = _reference(dark, frame, "dark")
+    denominator = np.maximum(flat_frame - dark_frame, min_denominator)
+    return ((raw - dark_frame) / denominator).astype(np.float32)
+
+
+def minus_log(transmission: np.ndarray, min_transmission: float = 1e-6) -> np.ndarray:
+    """Line integrals -log(T), float32; values below ``min_transmission`` (including zero, negative
+    or NaN counts) are clipped to it first, so the result is finite."""
+    if min_transmission <= 0:
+        raise ValueError(f"min_transmission must be positive, got {min_transmission}")
+    t = np.nan_to_num(np.asarray(transmission, dtype=np.float64), nan=min_transmission)
+    return (-np.log(np.clip(t, min_transmission, None))).astype(np.float32)
+
+
+def remove_zingers(
+    data: np.ndarray, size: int = 3, threshold: float | None = None, sigmas: float = 6.0
+) -> tuple[np.ndarray, int]:
+    """Replace isolated outliers (zingers, dead or hot pixels) by the local median.
+
+    The median filter runs over (angle, detector) for a 2D sinogram and within each projection
+    (rows, cols) for 3D data. A pixel is an outlier when it differs from the median by more than
+    ``threshold`` (data units) or, when ``threshold`` is None, by more than ``sigmas`` robust
+    standard deviations (1.4826 * median |residual| over the non-zero residuals). Returns (cleaned float32, outliers found).
+    """
+    arr = np.asarray(data, dtype=np.float32)
+    if size < 2:
+        raise ValueError(f"median filter size must be >= 2, got {size}")
+    footprint = (size, size) if arr.ndim == 2 else (1,) * (arr.ndim - 2) + (size, size)
+    med = ndimage.median_filter(arr, size=footprint, mode="nearest")
+    residual = arr - med
+    if threshold is None:
+        # the pixel is often its own median (residual exactly 0): take the scale from the rest
+        moving = np.abs(residual[residual != 0])
+        mad = float(np.median(moving)) if moving.size else 0.0
+        threshold = sigmas * 1.4826 * mad if mad > 0 else float(np.finfo(np.float32).tiny)
+    outliers = np.abs(residual) > threshold
+    return np.where(outliers, med, arr).astype(np.float32), int(outliers.sum())
+
+
+def preprocess(
+    data: np.ndarray,
+    flat: np.ndarray | None = None,
+    dark: np.ndarray | None = None,
+    zingers: bool = False,
+    min_transmission: float = 1e-6,
+) -> np.ndarray:
+    """Raw counts -> line integrals: optional zinger removal on the raw counts, flat/dark
+    correction and -log. Without ``flat``, ``data`` must already be line integrals and only the
+    zinger removal (if asked) is applied."""
+    arr = np.asarray(data, dtype=np.float32)
+    if zingers:
+        arr, _ = remove_zingers(arr)
+    if flat is None:
+        if dark is not None:
+            raise ValueError("a dark field without a flat field cannot be applied")
+        return arr
+    return minus_log(flat_dark_correct(arr, flat, dark), min_transmission)
+
+
+# --- centre of rotation -------------------------------------------------------------------------
+
+
+def _parallel_sinogram(sinogram: np.ndarray, geometry: Geometry) -> np.ndarray:
+    """A 2D (angles, cols) parallel-beam sinogram: 3D projections summed over rows (the parallel
+    projection of the z-integrated object, which shares the rotation axis)."""
+    if not isinstance(geometry, Parallel2D | Parallel3D):
+        raise ValueError(
+            f"centre estimation is implemented for parallel beam, not {geometry.type}; "
+            "give center_offset explicitly"
+        )
+    arr = np.asarray(sinogram, dtype=np.float64)
+    if arr.shape != tuple(geometry.data_shape):
+        raise ValueError(
+            f"data shape {arr.shape} disagrees with the geometry {geometry.data_shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ValueError("the sinogram holds NaN or Inf")
+    return arr.sum(axis=1) if arr.ndim == 3 else arr
+
+
+def _half_turn(angles: np.ndarray) -> np.ndarray:
+    """Indices of the angles forming one half turn [t0, t0 + pi), sorted, evenly spaced."""
+    rel = np.mod(angles - angles.min(), 2 * np.pi)
+    order = np.argsort(rel)
+    rel = rel[order]
+    keep = rel < np.pi - 1e-9
+    idx, rel = order[keep], rel[keep]
+    if len(idx) < 8:
+        raise ValueError("centre estimation needs at least 8 angles in a half turn")
+    steps = np.diff(rel)
+    step = float(np.median(steps))
+    if np.max(np.abs(steps - step)) > 0.05 * step or abs(rel[-1] + step - np.pi) > 0.5 * step:
+        raise ValueError("centre estimation needs evenly spaced angles covering 180 degrees")
+    return idx
+
+
+def _shift_rows(rows: np.ndarray, shift: float) -> np.ndarray:
+    """Rows shifted by ``shift`` pixels towards increasing index (band-limited Fourier shift on
+    edge-padded rows, so fractional shifts keep their high frequencies)."""
+    n = rows.shape[1]
+    pad = n // 2 + int(abs(shift)) + 2
+    padded = np.pad(rows, ((0, 0), (pad, pad)), mode="edge")
+    freq = np.fft.rfftfreq(padded.shape[1])
+    spectrum = np.fft.rfft(padded, axis=1) * np.exp(-2j * np.pi * freq * shift)
+    return np.fft.irfft(spectrum, n=padded.shape[1], axis=1)[:, pad : pad + n]
+
+
+def _wedge_mask(n_rows: int, n_cols: int, ratio: float, drop: int) -> np.ndarray:
+    """Fourier region a consistent 360-degree sinogram leaves (nearly) empty: |k| > pi ratio |j|.
+
+    k counts angular cycles per turn, j detector cycles per detector width; an object inside the
+    radius ``ratio`` * (half the detector width) has p_hat(k, j) ~ J_k(pi ratio j), which is
+    negligible for |k| > pi ratio |j| (so the band around k = 0 below ``drop`` is left out)."""
+    k = np.abs(np.fft.fftfreq(n_rows) * n_rows)[:, None]
+    j = np.abs(np.fft.fftfreq(n_cols) * n_cols)[None, :]
+    return ((k > np.pi * ratio * j + 1) & (k > drop)).astype(np.float64)
+
+
+def _vo_metric(half: np.ndarray, flipped: np.ndarray, offset: float, mask: np.ndarray) -> float:
+    # the row at theta + pi is the row at theta mirrored about the axis column (n-1)/2 + offset:
+    # M(c) = S(n - 1 + 2 offset - c) = flipped(c - 2 offset)
+    stitched = np.vstack([half, _shift_rows(flipped, 2.0 * offset)])
+    return float(np.mean(np.abs(np.fft.fft2(stitched)) * mask))
+
+
+def estimate_center_offset(
+    sinogram: np.ndarray,
+    geometry: Geometry,
+    search_range: float | None = None,
+    ratio: float = 0.5,
+) -> float:
+    """Offset of the rotation axis from the detector centre (detector pixels, contract sign).
+
+    Vo et al.'s Fourier method (Opt. Express 22, 2014): the half-turn sinogram S and its mirror
+    about a candidate axis, stacked, form a 360-degree sinogram that is consistent only at the
+    right axis; an inconsistent one spreads energy into the Fourier double wedge a compact
+    object leaves empty. The metric (mean |FFT| in that wedge) is minimised over offsets in
+    ``[-search_range, search_range]`` (default a quarter of the detector) in half-pixel steps,
+    then refined by golden-section search with band-limited sub-pixel shifts.
+
+    ``sinogram`` is line integrals shaped like ``geometry.data_shape`` (parallel2d or parallel3d;
+    3D projections are summed over rows); angles must cover a half turn evenly (a full turn is
+    fine: its first half is used). ``ratio``: object radius over half the detector width.
+    """
+    sino2d = _parallel_sinogram(sinogram, geometry)
+    half = sino2d[_half_turn(geometry.angles_array())]
+    # the angles of a half turn may run either way round; the mirror relation does not care
+    half = half - np.median(half[:, [0, -1]])  # remove a constant background offset
+    n_rows, n_cols = half.shape
+    flipped = half[:, ::-1]
+    drop = max(1, min(20, int(np.ceil(0.05 * 2 * n_rows))))
+    mask = _wedge_mask(2 * n_rows, n_cols, ratio, drop)
+    limit = float(search_range if search_range is not None else n_cols / 4)
+    candidates = np.arange(-limit, limit + 0.25, 0.5)
+    metrics = np.array([_vo_metric(half, flipped, c, mask) for c in candidates])
+    best = int(np.argmin(metrics))
+    lo = candidates[max(best - 1, 0)]
+    hi = candidates[min(best + 1, len(candidates) - 1)]
+    return _golden_section(lambda c: _vo_metric(half, flipped, c, mask), lo, hi, tol=0.01)
+
+
+def _golden_section(fn, lo: float, hi: float, tol: float) -> float:  # noqa: ANN001
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = lo, hi
+    c, d = b - ratio * (b - a), a + ratio * (b - a)
+    fc, fd = fn(c), fn(d)
+    while b - a > tol:
+        if fc < fd:
+            b, d, fd = d, c, fc
+            c = b - ratio * (b - a)
+            fc = fn(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + ratio * (b - a)
+            fd = fn(d)
+    return float((a + b) / 2.0)
