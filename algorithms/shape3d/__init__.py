@@ -1,0 +1,1 @@
+"""Shape from projections: a differentiable mesh projector and surface fitting (paper B)."""
