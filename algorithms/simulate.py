@@ -345,10 +345,15 @@ def available_phantoms(
 
 def simulate(phantom: str, request: SimulationRequest) -> SimulatedData:
     """Simulate the named phantom (see ``available_phantoms``) with the request's noise."""
-    providers = available_phantoms()
-    if phantom not in providers:
-        raise ValueError(f"unknown phantom {phantom!r}; known: {', '.join(sorted(providers))}")
-    sim = providers[phantom](request)
+    provider = None
+    for module in PHANTOM_MODULES:  # import providers one by one: most requests need only the first
+        provider = available_phantoms((module,)).get(phantom)
+        if provider is not None:
+            break
+    if provider is None:
+        known = ", ".join(sorted(available_phantoms()))
+        raise ValueError(f"unknown phantom {phantom!r}; known: {known}")
+    sim = provider(request)
     expected = tuple(request.geometry.data_shape)
     if tuple(sim.clean.shape[-len(expected) :]) != expected:
         raise ValueError(

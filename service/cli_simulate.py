@@ -144,16 +144,13 @@ def main(args: argparse.Namespace) -> int:
     from algorithms.io.exchange import truth_path, write_simulated
     from algorithms.simulate import SimulationRequest, available_phantoms, simulate
 
-    phantoms = available_phantoms()
     if args.list:
-        print("\n".join(sorted(phantoms)))
+        print("\n".join(sorted(available_phantoms())))
         return EXIT_OK
     if not args.phantom:
         return _fail("a PHANTOM name is needed (tomoseg simulate --list shows them)")
     if args.output is None:
         return _fail("-o FILE.h5 is needed")
-    if args.phantom not in phantoms:
-        return _fail(f"unknown phantom {args.phantom!r}; known: {', '.join(sorted(phantoms))}")
     is3d = args.phantom.endswith("_3d")
     try:
         geometry = _geometry(args, is3d)

@@ -290,12 +290,18 @@ def _frames_shape(src: _Source) -> tuple[int, ...]:
 def _spec_from(geometry: dict[str, Any] | str | GeometrySpec, where: str) -> GeometrySpec:
     if isinstance(geometry, GeometrySpec):
         return geometry
+    from pydantic import ValidationError
+
     try:
         return parse_geometry(geometry)
+    except ValidationError as exc:
+        parts = []
+        for err in exc.errors()[:3]:
+            loc = ".".join(str(x) for x in err.get("loc", ()))
+            parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+        raise DatasetError(f"invalid geometry ({where}): {'; '.join(parts)}") from None
     except (ValueError, TypeError) as exc:
-        first = str(exc).strip().splitlines()
-        detail = "; ".join(line.strip() for line in first[:3])
-        raise DatasetError(f"invalid geometry ({where}): {detail}") from None
+        raise DatasetError(f"invalid geometry ({where}): {exc}") from None
 
 
 def _default_spec(src: _Source, shape: tuple[int, ...]) -> GeometrySpec:
@@ -315,6 +321,8 @@ def _default_spec(src: _Source, shape: tuple[int, ...]) -> GeometrySpec:
 def _select_spec(
     src: _Source, shape: tuple[int, ...], geometry: dict[str, Any] | str | GeometrySpec | None
 ) -> tuple[GeometrySpec, str]:
+    if shape[-3] == 0 or (src.angles_deg is not None and len(src.angles_deg) == 0):
+        raise DatasetError(f"{src.data_name} holds no projections: empty angle list")
     if geometry is not None:
         return _spec_from(geometry, "given with the request"), "request"
     if src.geometry_in_file is not None:

@@ -1,0 +1,203 @@
+"""Dataset readers: formats, geometry precedence, flat/dark, slabs, auto centre, and every error."""
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from algorithms.geometry_schema import geometry_to_json
+from algorithms.io.datasets import DatasetError, inspect_dataset, load_dataset
+from algorithms.io.exchange import (
+    write_data_exchange,
+    write_npy_with_geometry,
+    write_nxtomo,
+)
+from algorithms.simulate import SimulationRequest, default_geometry, simulate
+
+THETA = np.linspace(0.0, 180.0, 12, endpoint=False)
+
+
+def _sino(rng: np.random.Generator, rows: int = 1, cols: int = 16) -> np.ndarray:
+    return rng.random((len(THETA), rows, cols)).astype(np.float32)
+
+
+def test_exchange_default_geometry_2d_and_3d(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_data_exchange(tmp_path / "a.h5", _sino(rng), THETA)
+    ds = load_dataset(tmp_path / "a.h5")
+    assert ds.geometry.type == "parallel2d" and ds.data.shape == (12, 16)
+    assert ds.meta["geometry_source"] == "default"
+    np.testing.assert_allclose(np.rad2deg(ds.geometry.angles_array()), THETA)
+    write_data_exchange(tmp_path / "b.h5", _sino(rng, rows=4), THETA)
+    ds3 = load_dataset(tmp_path / "b.h5")
+    assert ds3.geometry.type == "parallel3d" and ds3.data.shape == (12, 4, 16)
+
+
+def test_geometry_precedence_request_over_file(tmp_path: Path, rng: np.random.Generator) -> None:
+    geo = default_geometry("parallel2d", size=16, angles=12)
+    file_json = geometry_to_json(geo.with_center_offset(1.0))
+    write_data_exchange(tmp_path / "a.h5", _sino(rng), THETA, geometry_json=file_json)
+    assert load_dataset(tmp_path / "a.h5").geometry.center_offset == 1.0
+    request = geometry_to_json(geo.with_center_offset(-2.0))
+    ds = load_dataset(tmp_path / "a.h5", geometry=request)
+    assert ds.geometry.center_offset == -2.0 and ds.meta["geometry_source"] == "request"
+    assert inspect_dataset(tmp_path / "a.h5")["geometry"]["center_offset"] == 1.0
+
+
+def test_flat_dark_log_and_nxtomo_image_keys(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=24, angles=12)
+    sim = simulate("ring", SimulationRequest(geometry=geo, photons=2e4, seed=2))
+    assert sim.raw and sim.data.dtype == np.uint16
+    write_data_exchange(
+        tmp_path / "raw.h5", sim.data, THETA, geometry_to_json(geo), sim.flat, sim.dark
+    )
+    ds = load_dataset(tmp_path / "raw.h5")
+    assert ds.meta["preprocessed"]
+    assert np.abs(ds.data - sim.clean).max() < 0.05
+    # NXtomo with flats, darks and an invalid (3) frame that must be ignored
+    write_nxtomo(tmp_path / "scan.nxs", sim.data, THETA, flats=sim.flat, darks=sim.dark)
+    with h5py.File(tmp_path / "scan.nxs", "a") as f:
+        keys = f["entry/instrument/detector/image_key"]
+        k = keys[()]
+        k[-1] = 3
+        keys[...] = k
+    nx = load_dataset(
+        tmp_path / "scan.nxs", geometry=geometry_to_json(geo.with_angles(geo.angles[:-1]))
+    )
+    assert nx.meta["format"] == "nxtomo" and nx.data.shape == (11, 24)
+    np.testing.assert_allclose(nx.data, ds.data[:11], atol=1e-5)
+    info = inspect_dataset(
+        tmp_path / "scan.nxs", geometry=geometry_to_json(geo.with_angles(geo.angles[:-1]))
+    )
+    assert info["format"] == "nxtomo" and info["raw"]
+
+
+def test_nxtomo_paths_can_be_overridden(tmp_path: Path, rng: np.random.Generator) -> None:
+    with h5py.File(tmp_path / "odd.h5", "w") as f:
+        f["scan/frames"] = _sino(rng, rows=2)
+        f["scan/angles"] = THETA
+        f["scan/keys"] = np.zeros(len(THETA), dtype=int)
+    paths = {"data": "/scan/frames", "rotation_angle": "/scan/angles", "image_key": "/scan/keys"}
+    ds = load_dataset(tmp_path / "odd.h5", nxtomo_paths=paths)
+    assert ds.data.shape == (12, 2, 16)
+
+
+def test_spectral_and_npy(tmp_path: Path, rng: np.random.Generator) -> None:
+    data = rng.random((3, 12, 1, 16)).astype(np.float32)
+    write_data_exchange(tmp_path / "s.h5", data, THETA, energies_kev=[40.0, 60.0, 80.0])
+    ds = load_dataset(tmp_path / "s.h5")
+    assert ds.kind == "spectral" and ds.data.shape == (3, 12, 16)
+    np.testing.assert_array_equal(ds.energies_kev, [40.0, 60.0, 80.0])
+    geo = default_geometry("parallel2d", size=16, angles=12)
+    write_npy_with_geometry(tmp_path / "x.npy", data[0, :, 0, :], geometry_to_json(geo))
+    npy = load_dataset(tmp_path / "x.npy")
+    assert npy.meta["format"] == "npy" and npy.data.shape == (12, 16)
+    assert inspect_dataset(tmp_path / "x.npy")["shape"] == [12, 16]
+
+
+def test_rows_slab_reads_only_those_rows(tmp_path: Path, rng: np.random.Generator) -> None:
+    geo = default_geometry("parallel3d", size=16, angles=12)
+    data = _sino(rng, rows=16)
+    write_data_exchange(tmp_path / "v.h5", data, THETA, geometry_to_json(geo))
+    ds = load_dataset(tmp_path / "v.h5", rows=(4, 9))
+    np.testing.assert_array_equal(ds.data, data[:, 4:9, :])
+    assert ds.geometry.det_rows == 5 and ds.geometry.volume.shape == (5, 16, 16)
+    with pytest.raises(DatasetError, match="slab"):
+        load_dataset(tmp_path / "v.h5", rows=(10, 30))
+
+
+def test_auto_center_offset_is_estimated_and_recorded(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=48, angles=90).with_center_offset(2.5)
+    sim = simulate("three_materials", SimulationRequest(geometry=geo))
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    write_data_exchange(tmp_path / "c.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
+    ds = load_dataset(tmp_path / "c.h5")
+    assert abs(ds.meta["center_offset_used"] - 2.5) < 0.5
+    assert (
+        ds.meta["center_offset_estimated"]
+        and ds.geometry_json["center_offset"] == ds.geometry.center_offset
+    )
+
+
+# ------------------------------------------------------------------ errors, one test each
+def test_error_not_hdf5(tmp_path: Path) -> None:
+    (tmp_path / "x.h5").write_text("hello")
+    with pytest.raises(DatasetError, match="not an HDF5"):
+        load_dataset(tmp_path / "x.h5")
+
+
+def test_error_truncated_file(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_data_exchange(tmp_path / "a.h5", rng.random((12, 64, 64)).astype(np.float32), THETA)
+    blob = (tmp_path / "a.h5").read_bytes()
+    (tmp_path / "t.h5").write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(DatasetError, match="truncated|corrupt"):
+        load_dataset(tmp_path / "t.h5")
+
+
+def test_error_missing_dataset(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "m.h5", "w") as f:
+        f["exchange/other"] = np.zeros(3)
+    with pytest.raises(DatasetError, match="missing dataset"):
+        load_dataset(tmp_path / "m.h5")
+    with h5py.File(tmp_path / "n.h5", "w") as f:
+        f["exchange/data"] = np.zeros((3, 1, 8), dtype=np.float32)
+    with pytest.raises(DatasetError, match="theta"):
+        inspect_dataset(tmp_path / "n.h5")
+
+
+def test_error_shape_disagrees_with_geometry(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_data_exchange(tmp_path / "a.h5", _sino(rng), THETA)
+    wrong = geometry_to_json(default_geometry("parallel2d", size=20, angles=12))
+    with pytest.raises(DatasetError, match="disagrees"):
+        load_dataset(tmp_path / "a.h5", geometry=wrong)
+    with pytest.raises(DatasetError, match="disagrees"):
+        inspect_dataset(tmp_path / "a.h5", geometry=wrong)
+
+
+def test_error_nan_inf(tmp_path: Path, rng: np.random.Generator) -> None:
+    data = _sino(rng)
+    data[6, 0, 3] = np.nan
+    write_data_exchange(tmp_path / "a.h5", data, THETA)
+    with pytest.raises(DatasetError, match="NaN"):
+        load_dataset(tmp_path / "a.h5")
+    with pytest.raises(DatasetError, match="NaN"):
+        inspect_dataset(tmp_path / "a.h5")
+
+
+def test_error_empty_angle_list(tmp_path: Path) -> None:
+    write_data_exchange(tmp_path / "e.h5", np.zeros((0, 1, 8), np.float32), [])
+    with pytest.raises(DatasetError, match="empty angle list"):
+        load_dataset(tmp_path / "e.h5", geometry=None)
+
+
+def test_error_unsupported_dtype(tmp_path: Path) -> None:
+    with h5py.File(tmp_path / "c.h5", "w") as f:
+        f["exchange/data"] = np.zeros((12, 1, 8), dtype=np.complex64)
+        f["exchange/theta"] = THETA
+    with pytest.raises(DatasetError, match="dtype"):
+        load_dataset(tmp_path / "c.h5")
+
+
+def test_error_too_large(tmp_path: Path, rng: np.random.Generator, monkeypatch) -> None:
+    write_data_exchange(tmp_path / "a.h5", _sino(rng, rows=4), THETA)
+    with pytest.raises(DatasetError, match="too large"):
+        load_dataset(tmp_path / "a.h5", max_bytes=1000)
+    monkeypatch.setenv("TOMOSEG_MAX_DATASET_BYTES", "1000")
+    with pytest.raises(DatasetError, match="too large"):
+        inspect_dataset(tmp_path / "a.h5")
+
+
+def test_error_bad_geometry_and_missing_sidecar(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_data_exchange(tmp_path / "a.h5", _sino(rng), THETA)
+    with pytest.raises(DatasetError, match="invalid geometry"):
+        load_dataset(tmp_path / "a.h5", geometry={"version": 1, "type": "parallel2d"})
+    np.save(tmp_path / "lone.npy", np.zeros((12, 16), np.float32))
+    with pytest.raises(DatasetError, match="geometry JSON"):
+        load_dataset(tmp_path / "lone.npy")
+    (tmp_path / "bad.npy").write_bytes(b"nonsense")
+    with pytest.raises(DatasetError, match="npy"):
+        load_dataset(tmp_path / "bad.npy")
+    assert isinstance(DatasetError("x"), ValueError)
+    json.dumps(inspect_dataset(tmp_path / "a.h5"))  # JSON-safe for the service
