@@ -1,0 +1,233 @@
+"""Regions from the joint reconstruction, their (rho_e, Zeff), library matches and the screening decision.
+
+Segmentation (documented choice): 1-D k-means (``classes`` clusters, air the lowest) on the
+bin-mean LAC image, then 8-connected components per class; components under
+``min_region_pixels`` are dropped. Each region's LACs are averaged after eroding it by
+``erosion`` pixels (away from blurred boundaries, the paper's "mean LAC over the region"), and
+their per-bin standard errors weight the SIMCAD fit. The decision is ``alarm``, ``clear`` or
+``abort``, always with a reason.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from algorithms.spectral.materials import Material
+from algorithms.spectral.simcad import Calibration, estimate
+
+
+def kmeans_1d(values: np.ndarray, classes: int, iterations: int = 50) -> np.ndarray:
+    """Cluster centres (sorted, ascending) of a 1-D sample by Lloyd's algorithm from quantile seeds."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    centres = np.quantile(v, (np.arange(classes) + 0.5) / classes)
+    if classes == 2:  # air dominates a bag slice: seed with the extremes instead
+        centres = np.array([np.quantile(v, 0.05), np.quantile(v, 0.995)])
+    for _ in range(iterations):
+        edges = 0.5 * (centres[1:] + centres[:-1])
+        idx = np.searchsorted(edges, v)
+        new = np.array(
+            [v[idx == k].mean() if np.any(idx == k) else centres[k] for k in range(classes)]
+        )
+        if np.allclose(new, centres):
+            break
+        centres = np.sort(new)
+    return centres
+
+
+def segment_regions(
+    lac_images: np.ndarray, classes: int = 2, min_region_pixels: int = 20
+) -> np.ndarray:
+    """Labels (ny, nx) int32 of the objects in (bins, ny, nx) LAC images (0 = air/background)."""
+    if classes < 2:
+        raise ValueError(f"segmentation needs at least 2 classes, got {classes}")
+    mean_image = np.asarray(lac_images, dtype=np.float64).mean(axis=0)
+    centres = kmeans_1d(mean_image, classes)
+    edges = 0.5 * (centres[1:] + centres[:-1])
+    cls = np.searchsorted(edges, mean_image)
+    labels = np.zeros(mean_image.shape, dtype=np.int32)
+    next_label = 1
+    structure = np.ones((3, 3), dtype=bool)
+    for k in range(1, classes):
+        components, count = ndimage.label(cls == k, structure=structure)
+        if count == 0:
+            continue
+        sizes = np.bincount(components.ravel(), minlength=count + 1)
+        for comp in range(1, count + 1):
+            if sizes[comp] >= min_region_pixels:
+                labels[components == comp] = next_label
+                next_label += 1
+    return labels
+
+
+def circular_mask(shape: tuple[int, int], center: tuple[float, float], radius: float) -> np.ndarray:
+    """Pixels whose centres lie within ``radius`` of ``center`` ([row, col] in volume pixels)."""
+    rows, cols = np.ogrid[0 : shape[0], 0 : shape[1]]
+    return (rows - center[0]) ** 2 + (cols - center[1]) ** 2 <= radius * radius
+
+
+def region_statistics(
+    lac_images: np.ndarray, mask: np.ndarray, erosion: int = 2
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Mean LAC per bin, its standard deviation and standard error, and the pixel count used.
+
+    The mask is eroded by ``erosion`` pixels first (kept un-eroded if erosion would empty it).
+    """
+    core = ndimage.binary_erosion(mask, iterations=erosion) if erosion > 0 else mask
+    if core.sum() < 4:
+        core = mask
+    values = np.asarray(lac_images, dtype=np.float64)[:, core]
+    count = int(values.shape[1])
+    if count == 0:
+        raise ValueError("empty region")
+    mean = values.mean(axis=1)
+    std = values.std(axis=1, ddof=1) if count > 1 else np.zeros_like(mean)
+    return mean, std, std / math.sqrt(count), count
+
+
+@dataclass(frozen=True)
+class Match:
+    material: Material | None
+    distance: float
+
+
+def nearest_material(
+    rho_e: float, z_eff: float, library: list[Material], zeff_exponent: float
+) -> Match:
+    """Nearest library material in relative (rho_e, Zeff) distance sqrt(drho^2 + dZ^2).
+
+    Library values are computed from composition on the calibration's Zeff convention, so the
+    comparison never mixes conventions.
+    """
+    if not (math.isfinite(rho_e) and math.isfinite(z_eff)) or not library:
+        return Match(None, float("inf"))
+    best, best_d = None, float("inf")
+    for m in library:
+        rm, zm = m.rho_e(), m.z_eff(zeff_exponent)
+        d = math.hypot((rho_e - rm) / rm, (z_eff - zm) / zm)
+        if d < best_d:
+            best, best_d = m, d
+    return Match(best, best_d)
+
+
+def _box_bounds(box: dict[str, Any], library: list[Material], zeff_exponent: float):  # noqa: ANN202
+    """(rho_lo, rho_hi, z_lo, z_hi) of a rule box on the calibration's convention, or None if n/a."""
+    if "materials" in box:
+        by_name = {m.name: m for m in library}
+        missing = [n for n in box["materials"] if n not in by_name]
+        if missing:
+            raise ValueError(f"alarm box {box.get('name')!r} names unknown materials {missing}")
+        margin = float(box.get("margin", 0.02))
+        rhos = [by_name[n].rho_e() for n in box["materials"]]
+        zs = [by_name[n].z_eff(zeff_exponent) for n in box["materials"]]
+        return (
+            min(rhos) * (1 - margin),
+            max(rhos) * (1 + margin),
+            min(zs) * (1 - margin),
+            max(zs) * (1 + margin),
+        )
+    try:
+        (r_lo, r_hi), (z_lo, z_hi) = box["rho_e"], box["z_eff"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"alarm box {box!r} needs 'materials' or 'rho_e'/'z_eff' ranges") from exc
+    l_box = box.get("zeff_exponent")
+    if l_box is not None and abs(float(l_box) - zeff_exponent) > 1e-6:
+        return None  # drawn on another Zeff convention: not comparable
+    return (float(r_lo), float(r_hi), float(z_lo), float(z_hi))
+
+
+def classify_regions(
+    lac_images_per_cm: np.ndarray,
+    labels: np.ndarray,
+    calibration: Calibration,
+    library: list[Material],
+    rules: dict[str, Any],
+    erosion: int = 2,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Per-region classification entries (contract §3) and the decision {"decision", "reason"}."""
+    if lac_images_per_cm.shape[0] != calibration.bins:
+        return [], {
+            "decision": "abort",
+            "reason": f"data has {lac_images_per_cm.shape[0]} energy bins, calibration {calibration.bins}",
+        }
+    threat_categories = set(rules.get("threat_categories", ["threat", "simulant"]))
+    max_distance = float(rules.get("max_match_distance", 0.05))
+    max_lac = float(rules.get("max_lac_per_cm", float("inf")))
+    boxes = [
+        (b, _box_bounds(b, library, calibration.zeff_exponent)) for b in rules.get("boxes", [])
+    ]
+    regions: list[dict[str, Any]] = []
+    alarms: list[str] = []
+    aborts: list[str] = []
+    for label in range(1, int(labels.max()) + 1):
+        mask = labels == label
+        if not mask.any():
+            continue
+        mean, std, sem, count = region_statistics(lac_images_per_cm, mask, erosion)
+        est = estimate(calibration, mean, sem)
+        match = nearest_material(est.rho_e, est.z_eff, library, calibration.zeff_exponent)
+        rows, cols = np.nonzero(mask)
+        entry: dict[str, Any] = {
+            "region": label,
+            "pixels": int(mask.sum()),
+            "pixels_used": count,
+            "centroid": [float(rows.mean()), float(cols.mean())],
+            "lac": [float(v) for v in mean],
+            "lac_std": [float(v) for v in std],
+            "rho_e": {"value": _finite(est.rho_e), "uncertainty": _finite(est.rho_e_std)},
+            "z_eff": {"value": _finite(est.z_eff), "uncertainty": _finite(est.z_eff_std)},
+            "fit_residual": _finite(est.residual),
+            "match": {
+                "material": None if match.material is None else match.material.name,
+                "category": None if match.material is None else match.material.category,
+                "distance": _finite(match.distance),
+                "within_tolerance": bool(match.distance <= max_distance),
+            },
+            "alarm": False,
+            "alarm_reasons": [],
+        }
+        reasons: list[str] = entry["alarm_reasons"]
+        if float(mean.mean()) > max_lac:
+            aborts.append(
+                f"region {label} is too dense to see through (mean LAC {mean.mean():.2f}/cm)"
+            )
+        elif not est.valid:
+            aborts.append(f"region {label} gives an unphysical (rho_e, Zeff) estimate")
+        else:
+            if (
+                match.material is not None
+                and match.distance <= max_distance
+                and match.material.category in threat_categories
+            ):
+                reasons.append(f"matches {match.material.category} {match.material.name}")
+            for box, bounds in boxes:
+                if bounds is None:
+                    continue
+                r_lo, r_hi, z_lo, z_hi = bounds
+                if r_lo <= est.rho_e <= r_hi and z_lo <= est.z_eff <= z_hi:
+                    reasons.append(f"inside alarm box {box.get('name', 'unnamed')!r}")
+        entry["alarm"] = bool(reasons)
+        if reasons:
+            alarms.append(f"region {label}: {'; '.join(reasons)}")
+        regions.append(entry)
+    if aborts:
+        decision = {"decision": "abort", "reason": "; ".join(aborts)}
+    elif alarms:
+        decision = {"decision": "alarm", "reason": "; ".join(alarms)}
+    elif not regions:
+        decision = {"decision": "clear", "reason": "no object found in the slice"}
+    else:
+        decision = {
+            "decision": "clear",
+            "reason": f"{len(regions)} region(s), none matches a threat rule",
+        }
+    return regions, decision
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no NaN/inf: report them as null."""
+    return float(value) if math.isfinite(value) else None
