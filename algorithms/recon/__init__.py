@@ -1,5 +1,7 @@
 """Classic reconstruction: FBP/FDK, SIRT, SART/OS-SART, CGLS and TV by the PDHG engine."""
 
+from algorithms.recon.cgls import cgls
+from algorithms.recon.fbp import FILTERS, fbp
 from algorithms.recon.functions import (
     BlockFunction,
     ConvexFunction,
@@ -13,9 +15,12 @@ from algorithms.recon.functions import (
 )
 from algorithms.recon.pdhg import BlockOperator, pdhg
 from algorithms.recon.result import ReconResult
+from algorithms.recon.sart import sart, subset_order
+from algorithms.recon.sirt import sirt
 from algorithms.recon.tv import tv
 
 __all__ = [
+    "FILTERS",
     "BlockFunction",
     "BlockOperator",
     "ConvexFunction",
@@ -27,6 +32,11 @@ __all__ = [
     "ReconResult",
     "ScaledFunction",
     "ZeroFunction",
+    "cgls",
+    "fbp",
     "pdhg",
+    "sart",
+    "sirt",
+    "subset_order",
     "tv",
 ]

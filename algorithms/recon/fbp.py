@@ -1,0 +1,238 @@
+"""Filtered backprojection: parallel beam, fan beam (flat detector), slice-wise parallel 3D and FDK.
+
+All geometries share one recipe (Kak & Slaney ch. 3; Feldkamp, Davis & Kress 1984 for cone):
+
+    f(x) = sum_theta  dtheta_i * w_redundancy * W_dist(x, theta) * Q_theta(u(x, theta))
+
+- parallel: Q = p * h (ramp filter along the detector), u = x . e_u, W_dist = 1;
+- fan / cone, flat detector: the data are rescaled to a virtual detector through the rotation axis
+  (u' = u / M, M the magnification), cosine pre-weighted by D / sqrt(D^2 + u'^2 [+ v'^2]) (D the
+  source-origin distance), ramp-filtered along u', and backprojected with the distance weight
+  1 / U^2, U = (D - x . s) / D, at u' = (x . e_u) / U (and v' = z / U for cone);
+- redundancy: 1/2 for a full 360-degree scan, Parker weights for a short scan (range < 2 pi, at
+  least pi + the full fan angle), pi / range for parallel beam over more than pi.
+
+The ramp h is the band-limited Ram-Lak kernel built in the spatial domain (no DC error), applied by
+zero-padded FFT and multiplied by an optional window (shepp-logan, cosine, hamming, hann). The
+backprojection is pixel-driven (linear interpolation on the detector; ``_backproject``), independent
+of the projector used by the iterative methods. A disk of attenuation 1 reconstructs to 1 (tests/recon/test_fbp.py).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+import scipy.fft
+import torch
+
+from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D
+from algorithms.operators.base import resolve_device
+from algorithms.recon._backproject import BackprojectionPlan, backproject
+
+FilterName = Literal["ram-lak", "shepp-logan", "cosine", "hamming", "hann"]
+FILTERS: tuple[str, ...] = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
+
+
+def ramp_filter(n_det: int, spacing: float, filter: str = "ram-lak") -> torch.Tensor:
+    """Frequency response (float64, length n_pad) of the windowed ramp for ``n_det`` bins.
+
+    n_pad is the next power of two >= 2 n_det (so the circular convolution never wraps). The
+    response already carries the 1/spacing of the continuous convolution integral.
+    """
+    if filter not in FILTERS:
+        raise ValueError(f"unknown filter {filter!r}; choose one of {', '.join(FILTERS)}")
+    n_pad = max(64, 1 << int(math.ceil(math.log2(2 * n_det))))
+    n = np.concatenate([np.arange(0, n_pad // 2 + 1), np.arange(-n_pad // 2 + 1, 0)])
+    kernel = np.zeros(n_pad)
+    kernel[0] = 0.25
+    odd = n % 2 == 1
+    kernel[odd] = -1.0 / (np.pi * n[odd]) ** 2
+    response = np.real(np.fft.fft(kernel))
+    omega = 2.0 * np.pi * np.fft.fftfreq(n_pad)  # radians per sample in [-pi, pi)
+    if filter == "shepp-logan":
+        half = omega / 2.0
+        response *= np.where(half == 0, 1.0, np.sin(half) / np.where(half == 0, 1.0, half))
+    elif filter == "cosine":
+        response *= np.cos(omega / 2.0)
+    elif filter == "hamming":
+        response *= 0.54 + 0.46 * np.cos(omega)
+    elif filter == "hann":
+        response *= 0.5 + 0.5 * np.cos(omega)
+    return torch.as_tensor(response / spacing, dtype=torch.float64)
+
+
+def _filter_rows(data: torch.Tensor, spacing: float, filter: str) -> torch.Tensor:
+    """Ramp-filter along the last axis (zero-padded, frequency domain)."""
+    n_det = data.shape[-1]
+    response = ramp_filter(n_det, spacing, filter)
+    n_pad = response.shape[0]
+    half = response[: n_pad // 2 + 1]
+    if data.device.type == "cpu":  # scipy's pocketfft is far faster than torch's on the CPU here
+        spectrum = scipy.fft.rfft(data.numpy(), n=n_pad, axis=-1)
+        out = scipy.fft.irfft(spectrum * half.numpy().astype(np.float32), n=n_pad, axis=-1)
+        return torch.from_numpy(np.ascontiguousarray(out[..., :n_det], dtype=np.float32))
+    spectrum_t = torch.fft.rfft(data, n=n_pad, dim=-1)
+    half_t = half.to(device=data.device, dtype=torch.float32)
+    return torch.fft.irfft(spectrum_t * half_t, n=n_pad, dim=-1)[..., :n_det]
+
+
+def angle_weights(angles: np.ndarray) -> np.ndarray:
+    """Quadrature weight per angle: half the distance to each neighbour (in sorted order)."""
+    n = angles.size
+    if n == 1:
+        return np.array([np.pi])
+    order = np.argsort(angles)
+    sorted_angles = angles[order]
+    gaps = np.diff(sorted_angles)
+    mean_gap = float(np.median(gaps)) if gaps.size else np.pi
+    left = np.concatenate([[mean_gap], gaps])
+    right = np.concatenate([gaps, [mean_gap]])
+    weights = np.empty(n)
+    weights[order] = 0.5 * (left + right)
+    return weights
+
+
+def _angular_range(angles: np.ndarray) -> float:
+    """Covered range: the span plus one angular step (so 180 angles in [0, pi) cover pi)."""
+    w = angle_weights(angles)
+    return float(np.sum(w))
+
+
+def parker_weights(
+    angles: np.ndarray, gamma: np.ndarray, scan_range: float, max_fan: float
+) -> np.ndarray:
+    """Parker (1982) short-scan weights, shape (angles, len(gamma)), generalised to overscan.
+
+    ``gamma``: fan angle of each detector column in our frame, where the conjugate of (beta, gamma)
+    is (beta + pi - 2 gamma, -gamma); Parker's convention has +2 gamma, so his gamma is -gamma here
+    (also mirrored when the angles decrease). ``delta`` = (range - pi) / 2 >= max_fan.
+    """
+    direction = 1.0 if angles[-1] >= angles[0] else -1.0
+    beta = (angles - angles[0]) * direction
+    beta = beta - beta.min()
+    g = -gamma[None, :] * direction
+    b = beta[:, None]
+    delta = max((scan_range - np.pi) / 2.0, max_fan)
+    w = np.ones((angles.size, gamma.size))
+    rise = b < 2.0 * (delta - g)
+    w = np.where(rise, np.sin(np.pi / 4.0 * b / np.maximum(delta - g, 1e-12)) ** 2, w)
+    fall = b > np.pi - 2.0 * g
+    w = np.where(
+        fall, np.sin(np.pi / 4.0 * (np.pi + 2.0 * delta - b) / np.maximum(delta + g, 1e-12)) ** 2, w
+    )
+    return np.clip(w, 0.0, 1.0)
+
+
+def _as_tensor(data: np.ndarray | torch.Tensor, shape: tuple[int, ...], device: torch.device):
+    t = torch.as_tensor(np.asarray(data) if not isinstance(data, torch.Tensor) else data)
+    t = t.to(device=device, dtype=torch.float32)
+    if tuple(t.shape) != tuple(shape):
+        raise ValueError(f"data shape {tuple(t.shape)} does not match the geometry's {shape}")
+    if not bool(torch.isfinite(t).all()):
+        raise ValueError("data contains NaN or Inf")
+    return t
+
+
+def fbp(
+    geometry: Geometry,
+    data: np.ndarray | torch.Tensor,
+    filter: str = "ram-lak",
+    device: str = "cpu",
+) -> torch.Tensor:
+    """Filtered backprojection (FDK for ``cone3d``) of ``data`` in the layout of ``geometry``.
+
+    ``data``: sinogram (angles, detector) or projections (angles, rows, cols), line integrals in
+    world units. Returns the volume, float32 on ``device``, shape ``geometry.volume.shape``, in
+    attenuation per world unit. ``filter``: ram-lak (default), shepp-logan, cosine, hamming, hann.
+    """
+    dev = resolve_device(device)
+    sino = _as_tensor(data, geometry.data_shape, dev)
+    angles = geometry.angles_array()
+    d_theta = angle_weights(angles)
+    scan_range = _angular_range(angles)
+    if isinstance(geometry, Parallel2D | Parallel3D):
+        return _fbp_parallel(geometry, sino, filter, d_theta, scan_range)
+    return _fbp_divergent(geometry, sino, filter, d_theta, scan_range)
+
+
+def _fbp_parallel(
+    geometry: Parallel2D | Parallel3D,
+    sino: torch.Tensor,
+    filter: str,
+    d_theta: np.ndarray,
+    scan_range: float,
+) -> torch.Tensor:
+    col_spacing = (
+        geometry.det_spacing if isinstance(geometry, Parallel2D) else geometry.det_spacing[1]
+    )
+    # parallel rays repeat every pi: weight a longer scan down to one coverage
+    redundancy = math.pi / scan_range if scan_range > math.pi * 1.01 else 1.0
+    weights = torch.as_tensor(d_theta * redundancy, dtype=torch.float32, device=sino.device)
+    q = _filter_rows(sino, col_spacing, filter)
+    q = q * (weights[:, None] if q.ndim == 2 else weights[:, None, None])
+    return backproject(q, _plan(geometry, col_spacing))
+
+
+def _plan(geometry: Geometry, col_spacing: float) -> BackprojectionPlan:
+    """Kernel parameters: detector column / row of a voxel (see ``_backproject``)."""
+    angles = geometry.angles_array()
+    grid = geometry.volume
+    n_cols = geometry.det_count if isinstance(geometry, Parallel2D | Fan2D) else geometry.det_cols
+    divergent = isinstance(geometry, Fan2D | Cone3D)
+    mag = geometry.magnification if isinstance(geometry, Fan2D | Cone3D) else 1.0
+    rows = {}
+    if isinstance(geometry, Parallel3D | Cone3D):
+        rows = {
+            "row_scale": mag / geometry.det_spacing[0],
+            "row_offset": (geometry.det_rows - 1) / 2.0,
+        }
+    return BackprojectionPlan(
+        cos=np.cos(angles),
+        sin=np.sin(angles),
+        xs=grid.x_centers(),
+        ys=grid.y_centers(),
+        zs=grid.z_centers() if grid.ndim == 3 else np.zeros(0),
+        col_scale=mag / col_spacing,
+        col_offset=(n_cols - 1) / 2.0 + geometry.center_offset,
+        source_origin=geometry.source_origin if divergent else 0.0,  # type: ignore[union-attr]
+        **rows,
+    )
+
+
+def _fbp_divergent(
+    geometry: Fan2D | Cone3D,
+    sino: torch.Tensor,
+    filter: str,
+    d_theta: np.ndarray,
+    scan_range: float,
+) -> torch.Tensor:
+    dev = sino.device
+    d_so = geometry.source_origin
+    mag = geometry.magnification
+    col_spacing = geometry.det_spacing if isinstance(geometry, Fan2D) else geometry.det_spacing[1]
+    n_cols = sino.shape[-1]
+    cols_world = (np.arange(n_cols) - (n_cols - 1) / 2.0) * col_spacing - geometry.axis_u()
+    u_virtual = cols_world / mag  # on a detector through the rotation axis
+    angles = geometry.angles_array()
+
+    # cosine pre-weighting on the virtual detector
+    if isinstance(geometry, Fan2D):
+        pre = d_so / np.sqrt(d_so**2 + u_virtual**2)
+    else:
+        v_virtual = geometry.det_row_centers() / mag
+        pre = d_so / np.sqrt(d_so**2 + u_virtual[None, :] ** 2 + v_virtual[:, None] ** 2)
+    weighted = sino * torch.as_tensor(pre, dtype=torch.float32, device=dev)
+
+    # redundancy: 1/2 for a full turn, Parker for a short scan
+    gamma = np.arctan(u_virtual / d_so)
+    max_fan = float(np.max(np.abs(gamma)))
+    if scan_range >= 2.0 * math.pi * 0.99:
+        redundancy = np.full((angles.size, n_cols), math.pi / scan_range)
+    else:  # below pi + fan angle no weighting is exact; Parker's is still the least bad
+        redundancy = parker_weights(angles, gamma, scan_range, max_fan)
+    red = torch.as_tensor(redundancy * d_theta[:, None], dtype=torch.float32, device=dev)
+    weighted = weighted * (red if weighted.ndim == 2 else red[:, None, :])
+    q = _filter_rows(weighted, col_spacing / mag, filter)
+    return backproject(q, _plan(geometry, col_spacing))

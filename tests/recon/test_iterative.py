@@ -1,0 +1,103 @@
+"""SIRT, SART/OS-SART and CGLS on tiny dense problems with known least-squares solutions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from algorithms.geometry import Parallel2D, VolumeGrid
+from algorithms.metrics import psnr
+from algorithms.operators.projector import make_projector
+from algorithms.phantoms.analytic import Ellipse, line_integrals, rasterize
+from algorithms.rays import ray_bundle
+from algorithms.recon.cgls import cgls
+from algorithms.recon.sart import sart, subset_order
+from algorithms.recon.sirt import sirt
+
+
+@pytest.fixture
+def system(rng, dense_operator):
+    """A non-negative 'projection' matrix with rows grouped as (6 angles, 8 bins) over a 4x4 image."""
+    matrix = np.abs(rng.standard_normal((48, 16))) * (rng.random((48, 16)) < 0.6) + 0.01
+    x_true = np.abs(rng.standard_normal(16)) + 0.1
+    return dense_operator(matrix, (4, 4), (6, 8)), matrix, x_true
+
+
+def _t(a: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+    return torch.tensor(a.reshape(shape), dtype=torch.float32)
+
+
+def test_sirt_converges_to_the_weighted_least_squares_solution(system, rng):
+    op, m, _ = system
+    y = rng.random(48) * 3  # inconsistent data
+    res = sirt(op, _t(y, (6, 8)), iterations=3000, relaxation=1.8, nonneg=False)
+    w = 1.0 / m.sum(axis=1)  # SIRT's fixed point solves A^T R (y - A x) = 0
+    x_ref = np.linalg.lstsq(m * np.sqrt(w)[:, None], y * np.sqrt(w), rcond=None)[0]
+    assert np.abs(res.image.numpy().ravel() - x_ref).max() < 2e-3 * np.abs(x_ref).max()
+    residual = [r["residual"] for r in res.convergence]
+    assert residual[-1] < residual[0] and all(np.isfinite(residual))
+
+
+def test_sirt_nonnegativity_and_callback_stop(system):
+    op, m, x_true = system
+    y = m @ (x_true - 0.8)  # a truth with negative parts
+    assert float(sirt(op, _t(y, (6, 8)), iterations=50).image.min()) >= 0.0
+    res = sirt(op, _t(y, (6, 8)), iterations=50, callback=lambda s: s.iteration >= 4)
+    assert res.stopped_early and res.iterations == 4
+
+
+def test_cgls_reaches_least_squares_in_few_iterations(system, rng):
+    op, m, _ = system
+    y = rng.random(48) * 3
+    res = cgls(op, _t(y, (6, 8)), iterations=40, tol=1e-6)
+    x_ref = np.linalg.lstsq(m, y, rcond=None)[0]
+    assert np.abs(res.image.numpy().ravel() - x_ref).max() < 5e-3 * np.abs(x_ref).max()
+    assert res.iterations <= 40
+    assert res.convergence[-1]["normal_residual"] < 1e-3 * res.convergence[0]["normal_residual"]
+    stopped = cgls(op, _t(y, (6, 8)), iterations=40, callback=lambda s: s.iteration == 2)
+    assert stopped.stopped_early and stopped.iterations == 2
+
+
+@pytest.mark.parametrize(
+    "subsets,order", [(None, "random"), (None, "golden"), (2, "random"), (3, "sequential")]
+)
+def test_sart_and_os_sart_recover_consistent_data(system, subsets, order):
+    op, m, x_true = system
+    y = _t(m @ x_true, (6, 8))
+    res = sart(op, y, iterations=150, subsets=subsets, order=order, relaxation=1.0)
+    assert np.abs(res.image.numpy().ravel() - x_true).max() < 0.02 * x_true.max()
+    assert res.convergence[-1]["residual"] < 0.01 * res.convergence[0]["residual"]
+    stopped = sart(op, y, iterations=10, subsets=subsets, order=order, callback=lambda s: True)
+    assert stopped.stopped_early and stopped.iterations == 1
+
+
+def test_subset_order_partitions_and_golden_spreads():
+    for order in ("random", "golden", "sequential"):
+        groups = subset_order(30, 6, order)
+        assert sorted(np.concatenate(groups).tolist()) == list(range(30))
+    golden = [int(g[0]) for g in subset_order(40, 40, "golden")]
+    gaps = np.abs(np.diff(golden))
+    assert np.min(np.minimum(gaps, 40 - gaps)) >= 8  # consecutive angles always far apart
+    with pytest.raises(ValueError):
+        subset_order(10, 11)
+
+
+def test_sart_random_order_beats_sequential_after_one_sweep():
+    grid = VolumeGrid(shape=(40, 40), voxel_size=(1.0, 1.0))
+    shapes = [
+        Ellipse(center=(0.0, 0.0), axes=(16.0, 12.0), value=1.0),
+        Ellipse(center=(4.0, 2.0), axes=(5.0, 3.0), angle_deg=30.0, value=0.5),
+    ]
+    geometry = Parallel2D(
+        angles=tuple(np.linspace(0, np.pi, 60, endpoint=False)), volume=grid, det_count=60
+    )
+    y = torch.tensor(line_integrals(shapes, *ray_bundle(geometry)), dtype=torch.float32)
+    truth = rasterize(shapes, grid)
+    op = make_projector(geometry)
+    quality = {
+        order: psnr(sart(op, y, iterations=1, order=order).image.numpy(), truth)
+        for order in ("random", "golden", "sequential")
+    }
+    assert quality["random"] > quality["sequential"] + 4.0, quality
+    assert quality["golden"] > quality["sequential"] + 4.0, quality
