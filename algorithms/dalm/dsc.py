@@ -20,10 +20,11 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from algorithms.dalm.alm import ALM, boundary_mask, edge_table
+from algorithms.dalm.alm import ALM, boundary_mask
 
 MIN_ANGLE = np.deg2rad(10.0)
 DEG_ANGLE = np.deg2rad(2.0)
+FLIP_ANGLE = np.deg2rad(30.0)  # pairs of triangles both better than this are left alone
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,8 @@ class DSCParams:
     """Thresholds relative to the target edge length L (= l1) and A = sqrt(3)/4 L^2 (DSC defaults)."""
 
     edge_length: float = 4.0
-    passes: int = 10
+    passes: int = 3  # move/fix rounds per deformation; what is left is recomputed next iteration
+    resize_every: int = 5  # resize after every n-th deformation
     long_edge: float = 2.0
     short_edge: float = 0.5
     degenerate_edge: float = 0.1
@@ -59,26 +61,60 @@ class Topology:
 
 def build_topology(alm: ALM) -> Topology:
     tris, labels = alm.triangles, alm.labels
-    n_tri, n_vert = len(tris), len(alm.vertices)
-    _half, twin = edge_table(tris)
-    neighbours = np.where(twin >= 0, twin % max(n_tri, 1), -1).reshape(3, n_tri).T.copy()
-    flat = tris.ravel()
-    order = np.argsort(flat, kind="stable")
-    star_idx = (order // 3).astype(np.int64)
-    star_ptr = np.zeros(n_vert + 1, dtype=np.int64)
-    np.cumsum(np.bincount(flat, minlength=n_vert), out=star_ptr[1:])
+    n_vert = len(alm.vertices)
+    neighbours, star_ptr, star_idx = _topology_kernel(tris, n_vert)
     boundary = boundary_mask(alm.vertices, alm.half_extent)
-    # interface edges between two labels inside the domain; count them per vertex for junctions
-    other = np.where(neighbours >= 0, labels[np.maximum(neighbours, 0)], -1)
-    is_iface = (neighbours >= 0) & (other != labels[:, None])
-    ends_a = tris[is_iface]
-    ends_b = tris[:, [1, 2, 0]][is_iface]
-    count = np.bincount(np.concatenate([ends_a, ends_b]), minlength=n_vert) // 2
+    count, n_labels_around = _interface_counts(tris, labels, neighbours, star_ptr, star_idx)
     interface = count > 0
     # a junction has more than two interface edges or more than two labels around it
-    n_labels_around = _labels_around(star_ptr, star_idx, labels)
     junction = (count > 2) | (n_labels_around > 2)
     return Topology(neighbours, star_ptr, star_idx, boundary, interface, junction)
+
+
+@numba.njit(cache=True)
+def _topology_kernel(triangles, n_vert):  # noqa: ANN001
+    """Vertex stars by counting sort, then each edge's twin found in the star of its end."""
+    n_tri = triangles.shape[0]
+    star_ptr = np.zeros(n_vert + 1, dtype=np.int64)
+    for t in range(n_tri):
+        for j in range(3):
+            star_ptr[triangles[t, j] + 1] += 1
+    for v in range(n_vert):
+        star_ptr[v + 1] += star_ptr[v]
+    fill = star_ptr[:-1].copy()
+    star_idx = np.empty(3 * n_tri, dtype=np.int64)
+    for t in range(n_tri):
+        for j in range(3):
+            v = triangles[t, j]
+            star_idx[fill[v]] = t
+            fill[v] += 1
+    neighbours = np.full((n_tri, 3), -1, dtype=np.int64)
+    for t in range(n_tri):
+        for j in range(3):
+            a = triangles[t, j]
+            b = triangles[t, (j + 1) % 3]
+            for p in range(star_ptr[b], star_ptr[b + 1]):
+                u = star_idx[p]
+                if u == t:
+                    continue
+                for k in range(3):
+                    if triangles[u, k] == b and triangles[u, (k + 1) % 3] == a:
+                        neighbours[t, j] = u
+    return neighbours, star_ptr, star_idx
+
+
+@numba.njit(cache=True)
+def _interface_counts(triangles, labels, neighbours, star_ptr, star_idx):  # noqa: ANN001
+    """Interface edges at each vertex (inside the domain) and distinct labels around it."""
+    n_vert = star_ptr.shape[0] - 1
+    count = np.zeros(n_vert, dtype=np.int64)
+    for t in range(triangles.shape[0]):
+        for j in range(3):
+            u = neighbours[t, j]
+            if u > t and labels[u] != labels[t]:
+                count[triangles[t, j]] += 1
+                count[triangles[t, (j + 1) % 3]] += 1
+    return count, _labels_around(star_ptr, star_idx, labels)
 
 
 @numba.njit(cache=True)
@@ -186,7 +222,7 @@ def _smooth_kernel(vertices, triangles, star_ptr, star_idx, free):  # noqa: ANN0
 
 
 @numba.njit(cache=True)
-def _flip_kernel(vertices, triangles, labels, neighbours, valence, boundary):  # noqa: ANN001
+def _flip_kernel(vertices, triangles, labels, neighbours, valence, boundary, quality, good):  # noqa: ANN001
     """Flip non-interface edges whose flip raises the smaller minimum angle of the two triangles
     (convex quads only, no interior vertex left with fewer than 3 triangles)."""
     n_tri = triangles.shape[0]
@@ -198,6 +234,8 @@ def _flip_kernel(vertices, triangles, labels, neighbours, valence, boundary):  #
         for j in range(3):
             u = neighbours[t, j]
             if u < 0 or u < t or touched[u] or touched[t] or labels[u] != labels[t]:
+                continue
+            if quality[t] > good and quality[u] > good:
                 continue
             a = triangles[t, j]
             b = triangles[t, (j + 1) % 3]
@@ -450,26 +488,36 @@ def _split_kernel(vertices, triangles, labels, neighbours, cand_t, cand_j, n_ver
     return n_vert, n_tri
 
 
+@numba.njit(cache=True)
+def _quality_kernel(vertices, triangles):  # noqa: ANN001
+    n_tri = triangles.shape[0]
+    lengths = np.empty((n_tri, 3))
+    angles = np.empty(n_tri)
+    for t in range(n_tri):
+        a = triangles[t, 0]
+        b = triangles[t, 1]
+        c = triangles[t, 2]
+        ax, ay = vertices[a, 0], vertices[a, 1]
+        bx, by = vertices[b, 0], vertices[b, 1]
+        cx, cy = vertices[c, 0], vertices[c, 1]
+        lengths[t, 0] = np.hypot(bx - ax, by - ay)
+        lengths[t, 1] = np.hypot(cx - bx, cy - by)
+        lengths[t, 2] = np.hypot(ax - cx, ay - cy)
+        if _area2(ax, ay, bx, by, cx, cy) <= 0.0:
+            angles[t] = 0.0
+        else:
+            angles[t] = _min_angle(ax, ay, bx, by, cx, cy)
+    return lengths, angles
+
+
 def _edge_lengths(alm: ALM) -> np.ndarray:
     """Length of edge j of every triangle, shape (F, 3)."""
-    p = alm.vertices[alm.triangles]
-    return np.linalg.norm(p[:, [1, 2, 0]] - p, axis=2)
+    return _quality_kernel(alm.vertices, alm.triangles)[0]
 
 
 def _min_angles(alm: ALM) -> np.ndarray:
-    lengths = _edge_lengths(alm)
-    area2 = 2.0 * alm.areas()
-    # angle opposite edge j via atan2(2A, adjacent dot product)
-    la, lb, lc = lengths[:, 0], lengths[:, 1], lengths[:, 2]
-    angles = np.stack(
-        [
-            np.arctan2(area2, (la**2 + lc**2 - lb**2) / 2.0),
-            np.arctan2(area2, (la**2 + lb**2 - lc**2) / 2.0),
-            np.arctan2(area2, (lb**2 + lc**2 - la**2) / 2.0),
-        ],
-        axis=1,
-    )
-    return angles.min(axis=1)
+    """Smallest angle of every triangle (0 for inverted ones), shape (F,)."""
+    return _quality_kernel(alm.vertices, alm.triangles)[1]
 
 
 def compact(alm: ALM, payload: np.ndarray | None = None) -> np.ndarray | None:
@@ -498,7 +546,14 @@ def flip_edges(alm: ALM, sweeps: int = 3) -> int:
         topo = build_topology(alm)
         valence = np.diff(topo.star_ptr).astype(np.int64)
         n = _flip_kernel(
-            alm.vertices, alm.triangles, alm.labels, topo.neighbours, valence, topo.boundary
+            alm.vertices,
+            alm.triangles,
+            alm.labels,
+            topo.neighbours,
+            valence,
+            topo.boundary,
+            _min_angles(alm),
+            FLIP_ANGLE,
         )
         total += n
         if n == 0:
@@ -512,10 +567,8 @@ def collapse_degenerate(
     """Collapse edges shorter than 0.1 L and faces with an angle under 2 deg or area under 0.04 A."""
     total = 0
     for _ in range(rounds):
-        lengths = _edge_lengths(alm)
-        bad_face = (_min_angles(alm) < DEG_ANGLE) | (
-            alm.areas() < params.degenerate_area * params.area
-        )
+        lengths, angles = _quality_kernel(alm.vertices, alm.triangles)
+        bad_face = (angles < DEG_ANGLE) | (alm.areas() < params.degenerate_area * params.area)
         short = lengths < params.degenerate_edge * params.edge_length
         t_idx, j_idx = np.nonzero(short | bad_face[:, None])
         if len(t_idx) == 0:
@@ -608,7 +661,13 @@ def resize(alm: ALM, params: DSCParams) -> None:
     flip_edges(alm, sweeps=2)
 
 
-def deform(alm: ALM, movers: np.ndarray, displacement: np.ndarray, params: DSCParams) -> float:
+def deform(
+    alm: ALM,
+    movers: np.ndarray,
+    displacement: np.ndarray,
+    params: DSCParams,
+    resize_mesh: bool = True,
+) -> float:
     """Move vertices ``movers`` by ``displacement`` (K, 2) without inverting any triangle, fixing
     the mesh after every pass (up to ``params.passes``), then resize. Returns the fraction of the
     displacement left unreached. What is left of each vertex's displacement travels with it
@@ -617,22 +676,28 @@ def deform(alm: ALM, movers: np.ndarray, displacement: np.ndarray, params: DSCPa
     if len(movers):
         remaining[movers] = displacement
     total = float(np.abs(remaining).sum()) or 1.0
-    for _ in range(params.passes if len(movers) else 1):
+    for _ in range(params.passes):
         topo = build_topology(alm)
         idx = np.nonzero(np.any(remaining != 0.0, axis=1) & ~topo.boundary)[0]
-        if len(idx) == 0 and len(movers):
+        if len(idx) == 0:
             break
         disp = np.ascontiguousarray(remaining[idx])
         _move_kernel(
             alm.vertices, alm.triangles, topo.star_ptr, topo.star_idx, idx.astype(np.int64), disp
         )
         remaining[idx] = disp
-        remaining[np.abs(remaining).sum(axis=1) < 1e-3 * params.edge_length] = 0.0
+        # what is left below 5% of an edge is dropped: the next iteration recomputes it anyway
+        remaining[np.abs(remaining).sum(axis=1) < 0.05 * params.edge_length] = 0.0
+        if float(np.abs(remaining).sum()) < 0.1 * total:
+            break
+        # blocked vertices: improve the mesh around them, then try again
         out = fix(alm, params, remaining)
         assert out is not None
         remaining = out
+    fix(alm, params)
     left = float(np.abs(remaining).sum()) / total
-    resize(alm, params)
+    if resize_mesh:
+        resize(alm, params)
     return left
 
 

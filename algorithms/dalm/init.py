@@ -86,21 +86,34 @@ def mesh_fbp(
 def kmeans_1d(
     values: np.ndarray, clusters: int, weights: np.ndarray | None = None, iterations: int = 100
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lloyd's k-means on scalars (area-weighted), centres initialised at quantiles; returns
-    (label per value ordered by increasing centre, centres)."""
+    """Lloyd's k-means on scalars (area-weighted); returns (label per value ordered by increasing
+    centre, centres). Started from quantiles and from an even spread over the value range, the
+    run with the smaller weighted inertia wins (quantile starts alone fall into a local optimum
+    when the background dominates)."""
     weights = np.ones_like(values) if weights is None else weights
-    centres = np.quantile(values, (np.arange(clusters) + 0.5) / clusters)
-    labels = np.zeros(len(values), dtype=np.int64)
-    for _ in range(iterations):
-        labels = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
-        new = centres.copy()
-        for k in range(clusters):
-            sel = labels == k
-            if np.any(sel):
-                new[k] = np.average(values[sel], weights=weights[sel])
-        if np.allclose(new, centres):
-            break
-        centres = new
+    lo, hi = np.percentile(values, [0.5, 99.5])
+    starts = [
+        np.quantile(values, (np.arange(clusters) + 0.5) / clusters),
+        np.linspace(lo, hi, clusters),
+    ]
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for centres in starts:
+        labels = np.zeros(len(values), dtype=np.int64)
+        for _ in range(iterations):
+            labels = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
+            new = centres.copy()
+            for k in range(clusters):
+                sel = labels == k
+                if np.any(sel):
+                    new[k] = np.average(values[sel], weights=weights[sel])
+            if np.allclose(new, centres):
+                break
+            centres = new
+        inertia = float(np.sum(weights * (values - centres[labels]) ** 2))
+        if best is None or inertia < best[0]:
+            best = (inertia, labels, centres)
+    assert best is not None
+    _inertia, labels, centres = best
     order = np.argsort(centres)
     rank = np.empty(clusters, dtype=np.int64)
     rank[order] = np.arange(clusters)

@@ -35,7 +35,8 @@ class DALMParams:
     lam: float = 0.01
     tau: float = 0.2
     max_iterations: int = 500
-    tol: float = 0.01
+    tol: float = 0.005
+    patience: int = 5  # consecutive iterations under tol before stopping
     circle_radius: float = 0.5
     relabel_every: int = 10
     background_fixed: bool = True
@@ -67,9 +68,18 @@ def estimate_attenuations(
     gram = flat[free] @ flat[free].T
     rhs = flat[free] @ rhs_data
     try:
-        out[free] = np.linalg.solve(gram, rhs)
+        solution = np.linalg.solve(gram, rhs)
     except np.linalg.LinAlgError:
-        out[free] = np.linalg.lstsq(gram, rhs, rcond=None)[0]
+        solution = np.linalg.lstsq(gram, rhs, rcond=None)[0]
+    if np.any(solution < 0):
+        # attenuations are non-negative: the same quadratic under mu >= 0 (NNLS on its factor)
+        from scipy.optimize import nnls
+
+        eigval, eigvec = np.linalg.eigh(gram)
+        root = eigvec * np.sqrt(np.maximum(eigval, 0.0))
+        target = (eigvec / np.where(eigval > 1e-12 * eigval.max(), np.sqrt(eigval), np.inf)).T @ rhs
+        solution = nnls(root.T, target)[0]
+    out[free] = solution
     return out
 
 
@@ -200,6 +210,11 @@ def dalm(
         )
     det = DetectorModel.from_geometry(geometry)
     data = np.asarray(data, dtype=np.float64)
+    # work in the paper's units (attenuations of order one per pixel) so alpha, lambda and tau
+    # mean the same whatever the data's units: the scale is the attenuation a chord as long as
+    # the detector would need to reach the largest measured value
+    mu_scale = max(float(np.max(np.abs(data))), 1e-30) / (det.n_det * det.du)
+    data = data / mu_scale
     if data.shape != det.shape:
         raise ValueError(f"sinogram shape {data.shape} does not match the geometry {det.shape}")
     shape = (int(geometry.volume.shape[0]), int(geometry.volume.shape[1]))
@@ -229,6 +244,7 @@ def dalm(
     timings["initialisation"] = time.perf_counter() - t0
     records: list[dict] = []
     n_angles = det.n_angles
+    calm = 0
     for it in range(1, params.max_iterations + 1):
         t1 = time.perf_counter()
         edges, left, right = alm.interface_edges()
@@ -251,8 +267,8 @@ def dalm(
         timings["projection_and_estimates"] += time.perf_counter() - t1
         record = {
             "iteration": it,
-            "residual": float(np.mean(residual**2)),
-            "attenuations": alm.attenuations.tolist(),
+            "residual": float(np.mean(residual**2)) * mu_scale**2,
+            "attenuations": (alm.attenuations * mu_scale).tolist(),
             "mean_displacement": float(np.linalg.norm(disp, axis=1).mean()) if len(disp) else 0.0,
             "force": magnitude,
             "vertices": len(alm.vertices),
@@ -261,14 +277,14 @@ def dalm(
         }
         if truth_attenuations is not None:
             record["attenuation_error"] = float(
-                np.mean(np.abs(alm.attenuations - np.asarray(truth_attenuations)))
+                np.mean(np.abs(alm.attenuations * mu_scale - np.asarray(truth_attenuations)))
             )
         t2 = time.perf_counter()
         relabelled = 0
         if params.relabel_every and it % params.relabel_every == 0:
             relabelled = relabel_triangles(alm, residual, det, params.lam)
         record["relabelled"] = relabelled
-        dsc.deform(alm, verts, disp, dsc_params)
+        dsc.deform(alm, verts, disp, dsc_params, resize_mesh=it % dsc_params.resize_every == 0)
         timings["deformation"] += time.perf_counter() - t2
         records.append(record)
         stop = notify(
@@ -280,11 +296,13 @@ def dalm(
                 stage="deform",
             ),
         )
-        if stop or (record["mean_displacement"] < params.tol and relabelled == 0 and it > 1):
+        calm = calm + 1 if record["mean_displacement"] < params.tol and relabelled == 0 else 0
+        if stop or calm >= params.patience:
             break
     # final attenuations for the final mesh
     edges, left, right = alm.interface_edges()
     per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
     alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
+    alm.attenuations = alm.attenuations * mu_scale
     timings["total"] = time.perf_counter() - t0
     return DALMResult(alm, records, timings, nu)
