@@ -109,7 +109,7 @@ async def finalize_dataset(
         path=str(path),
         registered=registered,
         format=info["format"],
-        shape={"shape": info["shape"]},
+        shape={"shape": info["shape"], "kind": info.get("kind", "projections")},
         dtype=info["dtype"],
         size=size,
         sha256=sha256,

@@ -113,6 +113,93 @@ def inspect_file(
     max_elements: int = 2 * 1024**3,
     max_dimension: int = 65_536,
 ) -> dict[str, Any]:
+    """Validate ``path`` and describe it: ``format``, ``shape``, ``dtype``, ``geometry``, ``kind``.
+
+    The service's own checks run first (magic bytes, dimension limits, every value finite: the
+    reader only samples three projections), then the data team's ``inspect_dataset`` (formats,
+    NXtomo keys, geometry against the shape). Raises InvalidDataset (422, or 415 for a file that
+    is neither HDF5 nor .npy).
+    """
+    fmt = sniff_format(path)
+    _precheck(path, fmt, max_elements, max_dimension)
+    try:
+        from algorithms.io.datasets import DatasetError, inspect_dataset
+    except ImportError:  # the reader is not installed: the service's own reader decides
+        return _inspect_fallback(
+            path, geometry, max_elements=max_elements, max_dimension=max_dimension
+        )
+    try:
+        info = inspect_dataset(path, geometry, max_bytes=max_elements * 8)
+    except DatasetError as exc:
+        raise InvalidDataset(str(exc)) from exc
+    except ValueError as exc:  # a geometry the schema rejects
+        raise InvalidDataset(f"invalid geometry: {exc}") from exc
+    return {
+        "format": info["format"],
+        "shape": list(info["shape"]),
+        "dtype": info["dtype"],
+        "geometry": info["geometry"],
+        "kind": info.get("kind", "projections"),
+    }
+
+
+def check_geometry(
+    path: Path, geometry: dict[str, Any], fmt: str, shape: list[int]
+) -> dict[str, Any]:
+    """A job's geometry override, checked against the stored dataset (no full rescan)."""
+    try:
+        from algorithms.io.datasets import DatasetError, inspect_dataset
+    except ImportError:
+        expected = _expected_shape(geometry)
+        if not _shape_agrees(tuple(shape), expected, fmt):
+            raise InvalidDataset(
+                f"the geometry expects data of shape {list(expected)} but the dataset holds {shape}"
+            ) from None
+        return geometry
+    try:
+        return inspect_dataset(path, geometry)["geometry"]
+    except DatasetError as exc:
+        raise InvalidDataset(str(exc)) from exc
+    except ValueError as exc:
+        raise InvalidDataset(f"invalid geometry: {exc}") from exc
+
+
+def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> None:
+    """Dimension limits before anything is read, then a full finiteness scan in blocks."""
+    import numpy as np
+
+    if fmt == "npy":
+        try:
+            data = np.load(path, mmap_mode="r", allow_pickle=False)
+        except ValueError as exc:
+            raise InvalidDataset(f"unreadable .npy file: {exc}") from exc
+        _check_dims(data.shape, max_elements, max_dimension)
+        _check_finite(data)
+        return
+    import h5py
+
+    try:
+        fh = h5py.File(path, "r")
+    except OSError as exc:
+        raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+    with fh:
+        try:
+            _, dset, _ = _find_hdf5_data(fh)
+            _check_dims(dset.shape, max_elements, max_dimension)
+            if dset.dtype.kind not in "fiu":
+                raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
+            _check_finite(dset)
+        except (OSError, KeyError, RuntimeError) as exc:
+            raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+
+
+def _inspect_fallback(
+    path: Path,
+    geometry: dict[str, Any] | None = None,
+    *,
+    max_elements: int = 2 * 1024**3,
+    max_dimension: int = 65_536,
+) -> dict[str, Any]:
     """Validate ``path`` and describe it: ``format``, ``shape``, ``dtype``, ``geometry``.
 
     Raises InvalidDataset (422, or 415 for a file that is neither HDF5 nor .npy).
@@ -164,7 +251,8 @@ def inspect_file(
             )
     elif fmt == "npy":
         raise InvalidDataset("a .npy sinogram needs a geometry (form field or JSON 'geometry')")
-    return {"format": fmt, "shape": list(shape), "dtype": dtype, "geometry": geometry}
+    kind = "spectral" if fmt == "dx-spectral" else "projections"
+    return {"format": fmt, "shape": list(shape), "dtype": dtype, "geometry": geometry, "kind": kind}
 
 
 def _shape_agrees(shape: tuple[int, ...], expected: tuple[int, ...], fmt: str) -> bool:

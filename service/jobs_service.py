@@ -93,29 +93,27 @@ def submit_job(
             f"no dataset {body.dataset_id!r}",
             errors=[{"field": "dataset_id", "message": "not found"}],
         )
-    is_spectral = dataset.format == "dx-spectral"
+    is_spectral = dataset.shape.get("kind") == "spectral"
     if (entry.input_kind == "spectral") != is_spectral:
         raise Problem(
             422,
-            f"{entry.name} needs {entry.input_kind} data; dataset {dataset.id} is {dataset.format}",
+            f"{entry.name} needs {entry.input_kind} data; dataset {dataset.id} holds {dataset.shape.get('kind')}",
             errors=[{"field": "dataset_id", "message": "wrong kind of data"}],
         )
     geometry = body.geometry
     if geometry is not None:
+        from pathlib import Path
+
         from service.datasets_service import parse_geometry_field
-        from service.inspection import InvalidDataset, _expected_shape, _shape_agrees
+        from service.inspection import InvalidDataset, check_geometry
 
         parse_geometry_field(geometry)
         try:
-            expected = _expected_shape(geometry)
+            check_geometry(Path(dataset.path), geometry, dataset.format, dataset.shape["shape"])
         except InvalidDataset as exc:
-            raise Problem(422, str(exc)) from exc
-        if not _shape_agrees(tuple(dataset.shape["shape"]), expected, dataset.format):
             raise Problem(
-                422,
-                f"the geometry expects data of shape {list(expected)} but dataset {dataset.id} holds {dataset.shape['shape']}",
-                errors=[{"field": "geometry", "message": "disagrees with the data"}],
-            )
+                422, str(exc), errors=[{"field": "geometry", "message": str(exc)}]
+            ) from exc
     if body.webhook_url is not None and not settings.webhook_secret:
         raise Problem(
             422,

@@ -186,7 +186,7 @@ def test_tus_upload_interrupted_and_resumed(client: TestClient, tmp_path: Path) 
     ds = client.get(f"/v1/datasets/{last.headers['tomoseg-dataset-id']}").json()
     import hashlib
 
-    assert ds["sha256"] == hashlib.sha256(raw).hexdigest() and ds["shape"] == [16, 1, 64]
+    assert ds["sha256"] == hashlib.sha256(raw).hexdigest() and ds["shape"] == [16, 64]
     assert client.post("/v1/uploads", headers={"Upload-Length": "10"}).status_code == 412
 
 

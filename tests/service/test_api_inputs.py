@@ -66,9 +66,9 @@ def test_geometry_disagreeing_with_data_is_422(
 ) -> None:
     path = write_dx(tmp_path / "g.h5", shape=(8, 1, 16))
     body = assert_problem(
-        upload(client, path, geometry=geometry_2d(angles=9, det=16)), 422, "[9, 16]"
+        upload(client, path, geometry=geometry_2d(angles=9, det=16)), 422, "disagrees"
     )
-    assert "[8, 1, 16]" in body["detail"]
+    assert "(9, 16)" in body["detail"] and "(8, 1, 16)" in body["detail"]
     assert_nothing_stored(client, settings)
 
 
@@ -200,7 +200,7 @@ def test_registration_inside_root_works_and_delete_keeps_file(
     response = client.post("/v1/datasets", json={"path": str(path)})
     assert response.status_code == 201, response.text
     ds = response.json()
-    assert ds["registered"] and ds["shape"] == [8, 1, 16]
+    assert ds["registered"] and ds["shape"] == [8, 16]
     import hashlib
 
     assert ds["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()

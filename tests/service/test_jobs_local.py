@@ -11,10 +11,30 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 from svc_helpers import wait_state, write_dx
 
 from workers.settings import Settings
+
+
+@pytest.fixture(scope="module")
+def shared(tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """One app (one spawned worker process) for the lifecycle tests: spawning costs seconds."""
+    from service.main import create_app
+
+    root = tmp_path_factory.mktemp("shared")
+    settings = Settings(
+        data_dir=root / "data",
+        diagnostics=True,
+        lease_seconds=5.0,
+        progress_interval_s=0.0,
+        _env_file=None,  # type: ignore[call-arg]
+    )
+    with TestClient(create_app(settings)) as client:
+        with open(write_dx(root / "scan.h5"), "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("scan.h5", fh)}).json()
+        yield client, ds, settings
 
 
 def submit(
@@ -58,9 +78,8 @@ def test_algorithms_publish_schemas(client: TestClient) -> None:
     assert schema.get("additionalProperties") is False
 
 
-def test_job_runs_and_serves_artifacts_with_range(
-    client: TestClient, dataset: dict[str, Any]
-) -> None:
+def test_job_runs_and_serves_artifacts_with_range(shared: Any) -> None:
+    client, dataset, _ = shared
     job = submit(client, dataset["id"], iterations=2, seconds_per_iteration=0.05, output_bytes=5000)
     assert job["state"] == "queued"
     done = wait_state(client, job["id"], ("succeeded", "failed"))
@@ -82,7 +101,8 @@ def test_job_runs_and_serves_artifacts_with_range(
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
 
 
-def test_idempotency_key_returns_the_first_job(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_idempotency_key_returns_the_first_job(shared: Any) -> None:
+    client, dataset, _ = shared
     first = submit(
         client, dataset["id"], headers={"Idempotency-Key": "scan-42"}, seconds_per_iteration=0
     )
@@ -97,11 +117,13 @@ def test_idempotency_key_returns_the_first_job(client: TestClient, dataset: dict
     )
     assert again.status_code == 202 and again.json()["id"] == first["id"]
     assert again.headers.get("idempotent-replayed") == "true"
-    assert len(client.get("/v1/jobs").json()["items"]) == 1
+    listed = [j["id"] for j in client.get("/v1/jobs", params={"page_size": 200}).json()["items"]]
+    assert listed.count(first["id"]) == 1
     wait_state(client, first["id"], ("succeeded",))
 
 
-def test_pagination_and_state_filter(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_pagination_and_state_filter(shared: Any) -> None:
+    client, dataset, _ = shared
     ids = [
         submit(client, dataset["id"], seconds_per_iteration=0, iterations=1)["id"] for _ in range(5)
     ]
@@ -117,11 +139,14 @@ def test_pagination_and_state_filter(client: TestClient, dataset: dict[str, Any]
         token = page["next_page_token"]
         if not token:
             break
-    assert sorted(seen) == sorted(ids) and len(seen) == 5
+    assert set(ids) <= set(seen) and len(seen) == len(set(seen))
+    all_succeeded = client.get("/v1/jobs", params={"state": "succeeded", "page_size": 200}).json()
+    assert len(seen) == len(all_succeeded["items"])
     assert client.get("/v1/jobs", params={"state": "running"}).json()["items"] == []
 
 
-def test_cancel_running_job_within_two_seconds(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_cancel_running_job_within_two_seconds(shared: Any) -> None:
+    client, dataset, _ = shared
     job = submit(client, dataset["id"], iterations=30, seconds_per_iteration=1.0)
     wait_state(client, job["id"], ("running",), timeout=30)
     time.sleep(1.2)  # inside an iteration
@@ -134,7 +159,8 @@ def test_cancel_running_job_within_two_seconds(client: TestClient, dataset: dict
     assert final["artifacts"] == []
 
 
-def test_cancel_queued_job_never_runs(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_cancel_queued_job_never_runs(shared: Any) -> None:
+    client, dataset, _ = shared
     blocker = submit(client, dataset["id"], iterations=3, seconds_per_iteration=0.5)
     queued = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
     answer = client.post(f"/v1/jobs/{queued['id']}/cancel").json()
@@ -145,9 +171,8 @@ def test_cancel_queued_job_never_runs(client: TestClient, dataset: dict[str, Any
     assert final["state"] == "cancelled" and final["started"] is None and final["attempts"] == 0
 
 
-def test_failing_job_records_error_and_worker_stays_healthy(
-    client: TestClient, dataset: dict[str, Any]
-) -> None:
+def test_failing_job_records_error_and_worker_stays_healthy(shared: Any) -> None:
+    client, dataset, _ = shared
     bad = submit(client, dataset["id"], algorithm="fail", message="boom at iteration 3")
     failed = wait_state(client, bad["id"], ("failed", "succeeded"))
     assert failed["state"] == "failed"
@@ -156,7 +181,8 @@ def test_failing_job_records_error_and_worker_stays_healthy(
     assert wait_state(client, good["id"], ("succeeded", "failed"))["state"] == "succeeded"
 
 
-def test_sse_events_resume_with_last_event_id(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_sse_events_resume_with_last_event_id(shared: Any) -> None:
+    client, dataset, _ = shared
     job = submit(client, dataset["id"], iterations=3, seconds_per_iteration=0.05)
     text = client.get(f"/v1/jobs/{job['id']}/events").text
     events = [block for block in text.split("\n\n") if block.startswith("id: ")]
@@ -170,9 +196,9 @@ def test_sse_events_resume_with_last_event_id(client: TestClient, dataset: dict[
     assert resumed_ids == ids[2:]
 
 
-def test_killed_local_worker_process_is_recovered(
-    client: TestClient, dataset: dict[str, Any], settings: Settings
-) -> None:
+@pytest.mark.slow
+def test_killed_local_worker_process_is_recovered(shared: Any) -> None:
+    client, dataset, settings = shared
     job = submit(client, dataset["id"], iterations=4, seconds_per_iteration=0.5)
     wait_state(client, job["id"], ("running",), timeout=30)
     run_json = None
@@ -188,16 +214,24 @@ def test_killed_local_worker_process_is_recovered(
     assert run_json["pid"] != pid
 
 
-def test_metrics_count_jobs(client: TestClient, dataset: dict[str, Any]) -> None:
+def test_metrics_count_jobs(shared: Any) -> None:
+    client, dataset, _ = shared
+
+    def succeeded() -> int:
+        text = client.get("/metrics").text
+        line = next(x for x in text.splitlines() if x.startswith('tomoseg_jobs{state="succeeded"}'))
+        return int(line.split()[-1])
+
+    before = succeeded()
     job = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
     wait_state(client, job["id"], ("succeeded",))
-    text = client.get("/metrics").text
-    assert 'tomoseg_jobs{state="succeeded"} 1' in text
-    assert "tomoseg_job_duration_seconds_count 1" in text
-    assert 'tomoseg_queue_depth{queue="local"}' in text
+    assert succeeded() == before + 1
+    assert "tomoseg_job_duration_seconds_count" in client.get("/metrics").text
+    assert 'tomoseg_queue_depth{queue="local"}' in client.get("/metrics").text
     assert client.get("/readyz").json()["checks"] == {"database": "ok", "broker": "ok"}
 
 
+@pytest.mark.slow
 def test_restart_keeps_records_and_requeues(settings: Settings, tmp_path: Path) -> None:
     from service.main import create_app
 
