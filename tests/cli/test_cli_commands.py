@@ -1,0 +1,174 @@
+"""`tomoseg simulate` / `tomoseg reconstruct`: outputs, exit codes, one-line errors, help."""
+
+import json
+from pathlib import Path
+
+import h5py
+import pytest
+
+from service import cli, cli_reconstruct
+
+
+def _run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
+    code = cli.main(argv)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+@pytest.fixture
+def dataset(tmp_path: Path, capsys: pytest.CaptureFixture) -> Path:
+    path = tmp_path / "sl.h5"
+    code, out, _ = _run(
+        [
+            "simulate",
+            "shepp_logan",
+            "-o",
+            str(path),
+            "--size",
+            "24",
+            "--angles",
+            "20",
+            "--noise",
+            "0.01",
+        ],
+        capsys,
+    )
+    assert code == 0 and json.loads(out)["data"] == str(path)
+    return path
+
+
+def test_simulate_writes_contract_layout_and_truth(dataset: Path) -> None:
+    with h5py.File(dataset) as f:
+        assert f["exchange/data"].shape == (20, 1, 24)
+        assert f["exchange/theta"][1] == pytest.approx(9.0)  # degrees
+        geo = json.loads(f["tomoseg/geometry"][()])
+        assert geo["type"] == "parallel2d"
+    with h5py.File(dataset.with_name("sl.truth.h5")) as t:
+        assert t["volume"].shape == (24, 24) and t["labels"].dtype == "uint8"
+        assert t["attenuations"].shape[0] == t["materials"].shape[0]
+
+
+def test_simulate_poisson_and_3d(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "p.h5"
+    code, _, _ = _run(
+        ["simulate", "ring", "-o", str(out), "--size", "16", "--angles", "8", "--photons", "500"],
+        capsys,
+    )
+    assert code == 0
+    with h5py.File(out) as f:
+        assert "data_white" in f["exchange"] and "data_dark" in f["exchange"]
+    code, _, _ = _run(
+        [
+            "simulate",
+            "shepp_logan_3d",
+            "-o",
+            str(tmp_path / "c.h5"),
+            "--type",
+            "cone3d",
+            "--size",
+            "12",
+            "--angles",
+            "6",
+        ],
+        capsys,
+    )
+    assert code == 0
+
+
+def test_reconstruct_end_to_end_quiet_when_piped(dataset: Path, tmp_path: Path, capsys) -> None:
+    code, out, err = _run(
+        [
+            "reconstruct",
+            str(dataset),
+            "--algorithm",
+            "sirt",
+            "--param",
+            "iterations=5",
+            "-o",
+            str(tmp_path / "o"),
+        ],
+        capsys,
+    )
+    assert code == 0 and err == ""  # no progress bar when stderr is not a terminal
+    summary = json.loads(out)
+    assert summary["iterations"] == 5 and (tmp_path / "o" / "volume.h5").exists()
+    assert (tmp_path / "o" / "convergence.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--algorithm", "nope"], "unknown algorithm"),
+        (["--algorithm", "sirt", "--param", "iterations=0"], "iterations"),
+        (["--algorithm", "sirt", "--param", "bogus=1"], "bogus"),
+        (["--algorithm", "sirt", "--param", "novalue"], "KEY=VALUE"),
+        (["--algorithm", "fbp", "--param", "filter=box"], "filter"),
+        (["--algorithm", "fbp", "--rows", "5"], "START:STOP"),
+    ],
+)
+def test_bad_input_exits_2_with_one_line(
+    dataset: Path, tmp_path: Path, capsys, argv, needle
+) -> None:
+    code, _, err = _run(["reconstruct", str(dataset), *argv, "-o", str(tmp_path / "o")], capsys)
+    assert code == 2
+    assert needle in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_bad_files_exit_2(tmp_path: Path, capsys) -> None:
+    junk = tmp_path / "junk.h5"
+    junk.write_text("not hdf5")
+    for target in (junk, tmp_path / "missing.h5"):
+        code, _, err = _run(
+            ["reconstruct", str(target), "--algorithm", "fbp", "-o", str(tmp_path)], capsys
+        )
+        assert code == 2 and len(err.strip().splitlines()) == 1
+    bad_geo = tmp_path / "g.json"
+    bad_geo.write_text("{not json")
+    code, _, err = _run(
+        [
+            "reconstruct",
+            str(junk),
+            "--algorithm",
+            "fbp",
+            "--geometry",
+            str(bad_geo),
+            "-o",
+            str(tmp_path),
+        ],
+        capsys,
+    )
+    assert code == 2 and "JSON" in err
+    code, _, err = _run(["simulate", "nope", "-o", str(tmp_path / "x.h5")], capsys)
+    assert code == 2 and "unknown phantom" in err
+
+
+def test_failure_exits_1(dataset: Path, tmp_path: Path, capsys, monkeypatch) -> None:
+    def boom(ctx, params):
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr("workers.catalog.load_pipeline", lambda entry: boom)
+    code, _, err = _run(
+        ["reconstruct", str(dataset), "--algorithm", "fbp", "-o", str(tmp_path)], capsys
+    )
+    assert code == 1 and "disk on fire" in err and "Traceback" not in err
+
+
+def test_help_explains_options_with_examples(capsys) -> None:
+    for cmd in ("simulate", "reconstruct"):
+        with pytest.raises(SystemExit) as exc:
+            cli.main([cmd, "--help"])
+        assert exc.value.code == 0
+        text = capsys.readouterr().out
+        assert "examples:" in text and "tomoseg " + cmd in text
+    assert cli_reconstruct.parse_value("3") == 3
+    assert cli_reconstruct.parse_value("[1, 2]") == [1, 2]
+    assert cli_reconstruct.parse_value("hann") == "hann"
+    assert cli_reconstruct.parse_params(["a=1", "b=x=y"]) == {"a": 1, "b": "x=y"}
+
+
+def test_progress_bar_reports_iteration_and_residual(capsys) -> None:
+    bar = cli_reconstruct._Progress(enabled=True)
+    bar(stage="sirt", fraction=0.5, iteration=5, iterations=10, message="residual 0.1")
+    bar.close()
+    err = capsys.readouterr().err
+    assert "it 5/10" in err and "residual 0.1" in err and "50%" in err
