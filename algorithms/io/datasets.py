@@ -381,32 +381,21 @@ def _read_field(src: _Source, which: str, rows: tuple[int, int] | None) -> np.nd
 
 
 def _flat_dark_log(raw: np.ndarray, white: np.ndarray, dark: np.ndarray) -> np.ndarray:
-    """-log((I - D) / (F - D)), with non-positive values clipped (projector team's routine if present)."""
-    try:
-        from algorithms import preprocessing  # type: ignore[attr-defined]
-    except ImportError:
-        preprocessing = None
-    fn = getattr(preprocessing, "flat_dark_log", None) if preprocessing is not None else None
-    if fn is not None:
-        return np.asarray(fn(raw, white, dark), dtype=np.float32)
-    eps = 1e-6
-    num = raw.astype(np.float64) - dark[..., None, :, :]
-    den = np.clip(white - dark, eps, None)[..., None, :, :]
-    return (-np.log(np.clip(num / den, eps, None))).astype(np.float32)
+    """-log((I - D) / (F - D)) with non-positive transmissions clipped (``algorithms.preprocessing``).
+
+    ``raw`` (…bins, angles, rows, cols); ``white`` / ``dark`` the mean fields (…bins, rows, cols).
+    """
+    from algorithms.preprocessing import flat_dark_correct, minus_log
+
+    if raw.ndim == 4:  # spectral: one correction per energy bin
+        return np.stack([_flat_dark_log(raw[b], white[b], dark[b]) for b in range(raw.shape[0])])
+    return minus_log(flat_dark_correct(raw, white, dark))
 
 
-def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> float:
-    """Centre-of-rotation offset (detector pixels) by the projector team's estimator, else a
-    sinusoid fit of the projections' centres of mass (exact for parallel-beam line integrals:
-    com(theta) = c + a cos(theta) + b sin(theta))."""
-    try:
-        from algorithms import preprocessing  # type: ignore[attr-defined]
-    except ImportError:
-        preprocessing = None
-    fn = getattr(preprocessing, "estimate_center_offset", None) if preprocessing else None
-    if fn is not None:
-        return float(fn(data, geometry))
-    sino = data if data.ndim == 2 else data[:, data.shape[1] // 2, :]
+def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
+    """Sinusoid fit of the projections' centres of mass, com(theta) = c + a cos + b sin: exact for
+    parallel-beam line integrals over any arc, approximate for fan/cone beams."""
+    sino = data if data.ndim == 2 else data.sum(axis=1)
     sino = np.clip(np.asarray(sino, dtype=np.float64), 0.0, None)
     mass = sino.sum(axis=1)
     keep = mass > 1e-9 * max(float(mass.max(initial=0.0)), 1e-300)
@@ -418,6 +407,20 @@ def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     design = np.column_stack([np.ones_like(t), np.cos(t), np.sin(t)])
     coef, *_ = np.linalg.lstsq(design, com, rcond=None)
     return float(coef[0])
+
+
+def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float, str]:
+    """Centre-of-rotation offset (detector pixels) and the method used: Vo's Fourier method
+    (``algorithms.preprocessing``) for parallel beams covering a half turn, otherwise the
+    centre-of-mass sinusoid fit."""
+    from algorithms.preprocessing import estimate_center_offset
+
+    if geometry.type in ("parallel2d", "parallel3d"):
+        try:
+            return float(estimate_center_offset(data, geometry)), "vo-fourier"
+        except ValueError:
+            pass  # e.g. less than a half turn of angles
+    return _com_center_offset(data, geometry), "centre-of-mass"
 
 
 def _slab_geometry(geometry: Geometry, rows: tuple[int, int]) -> Geometry:
@@ -524,12 +527,13 @@ def _load(
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
     offset_used: float | None = None
+    center_method = "given"
     if spec.needs_center_estimate:
-        offset_used = (
-            float(center_offset)
-            if center_offset is not None
-            else _estimate_center_offset(data[0] if spectral else data, spec.to_geometry(0.0))
-        )
+        if center_offset is not None:
+            offset_used = float(center_offset)
+        else:
+            probe = data[0] if spectral else data
+            offset_used, center_method = _estimate_center_offset(probe, spec.to_geometry(0.0))
     geo = spec.to_geometry(center_offset=offset_used)
     full_json = geometry_to_json(geo)
     if slab is not None:
@@ -547,6 +551,7 @@ def _load(
             "rows": list(slab) if slab else None,
             "center_offset_used": geo.center_offset,
             "center_offset_estimated": offset_used is not None and center_offset is None,
+            "center_offset_method": center_method,
             "preprocessed": preprocessed,
             "full_shape": list(shape),
             "full_geometry_json": full_json,
