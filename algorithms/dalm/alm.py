@@ -249,3 +249,18 @@ def alm_to_json(alm: ALM, voxel_size: float = 1.0, units: str = "mm") -> dict:
         "labels": alm.labels.tolist(),
         "attenuations": (alm.attenuations / voxel_size).tolist(),
     }
+
+
+def label_components(alm: ALM, label: int) -> int:
+    """Number of connected regions of ``label`` (triangles joined across shared edges)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_tri = len(alm.triangles)
+    _half, twin = edge_table(alm.triangles)
+    own = np.arange(3 * n_tri)
+    tri_a, tri_b = own % n_tri, np.where(twin >= 0, twin % n_tri, -1)
+    keep = (twin >= 0) & (alm.labels[tri_a] == label) & (alm.labels[np.maximum(tri_b, 0)] == label)
+    graph = coo_matrix((np.ones(int(keep.sum())), (tri_a[keep], tri_b[keep])), shape=(n_tri, n_tri))
+    _n, comp = connected_components(graph, directed=False)
+    return int(len(np.unique(comp[alm.labels == label])))

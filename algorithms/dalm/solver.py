@@ -32,7 +32,7 @@ class DALMParams:
     alpha: float = 8.0
     pdhg_iterations: int = 200
     l1: float = 4.0
-    lam: float = 0.01
+    lam: float = 1.0  # curve-length weight against the normalised data term (see docs/dalm.md)
     tau: float = 0.2
     max_iterations: int = 500
     tol: float = 0.005
@@ -94,7 +94,8 @@ def interface_forces(
     junctions (three or more labels) get the resultant of their edges' normals. lambda * kappa N
     is the discrete length gradient: the sum over interface edges of the unit vectors leaving the
     vertex over half their summed length (Frenet curvature for two edges, Young's balance at
-    junctions). ``scale`` = 1 / (angles * mu_max^2) makes tau unit-free.
+    junctions). ``scale`` = 1 / (angles * mu_max^2) normalises the data term (the energy's
+    first term divided by angles * mu_max^2), so tau and lambda are unit-free.
     Returns (vertex indices, displacements (K, 2), mean |displacement| before tau)."""
     edges, left, right = alm.interface_edges()
     inner = right >= 0
@@ -119,7 +120,7 @@ def interface_forces(
     verts = np.nonzero(weight > 0)[0]
     data_term = push[verts] / weight[verts, None] * residual_sum_at[verts, None]
     curvature = tangent[verts] / (0.5 * weight[verts, None])
-    force = (data_term + lam * curvature) * scale
+    force = data_term * scale + lam * curvature
     magnitude = float(np.linalg.norm(force, axis=1).mean())
     return verts, tau * force, magnitude
 
@@ -133,7 +134,12 @@ def _neighbour_labels(alm: ALM) -> np.ndarray:
 
 
 def relabel_triangles(
-    alm: ALM, residual: np.ndarray, det: DetectorModel, lam: float, max_fraction: float = 0.02
+    alm: ALM,
+    residual: np.ndarray,
+    det: DetectorModel,
+    lam: float,
+    scale: float = 1.0,
+    max_fraction: float = 0.02,
 ) -> int:
     """Label moves: give a triangle another label where that lowers the energy (3).
 
@@ -160,7 +166,7 @@ def relabel_triangles(
     areas = alm.areas()
     approx = sample_residual_sum(corners.mean(axis=1), residual, det) * areas / det.du
     deltas = alm.attenuations[None, :] - alm.attenuations[alm.labels][:, None]
-    gain = deltas * approx[:, None] - lam * d_len
+    gain = scale * deltas * approx[:, None] - lam * d_len
     gain[np.arange(n_tri), alm.labels] = -np.inf
     best = np.argmax(gain, axis=1)
     score = gain[np.arange(n_tri), best]
@@ -173,7 +179,7 @@ def relabel_triangles(
     inner = system.T @ residual.ravel()
     sq = np.asarray(system.multiply(system).sum(axis=0)).ravel()
     d = deltas[order, best[order]]
-    change = -d * inner + 0.5 * d * d * sq + lam * d_len[order, best[order]]
+    change = scale * (-d * inner + 0.5 * d * d * sq) + lam * d_len[order, best[order]]
     used = np.zeros(len(alm.vertices), dtype=bool)
     done = 0
     for q in np.argsort(change):
@@ -282,7 +288,7 @@ def dalm(
         t2 = time.perf_counter()
         relabelled = 0
         if params.relabel_every and it % params.relabel_every == 0:
-            relabelled = relabel_triangles(alm, residual, det, params.lam)
+            relabelled = relabel_triangles(alm, residual, det, params.lam, scale)
         record["relabelled"] = relabelled
         dsc.deform(alm, verts, disp, dsc_params, resize_mesh=it % dsc_params.resize_every == 0)
         timings["deformation"] += time.perf_counter() - t2
@@ -293,6 +299,7 @@ def dalm(
                 it,
                 params.max_iterations,
                 {"residual": record["residual"], "mean_displacement": record["mean_displacement"]},
+                estimate=alm.copy,
                 stage="deform",
             ),
         )
