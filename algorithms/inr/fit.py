@@ -1,0 +1,333 @@
+"""Fitting a SIREN to projection data with the ray regulariser (paper C eq. 2-6), and sampling it."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from algorithms.geometry import Geometry, VolumeGrid
+from algorithms.inr.network import Siren, SirenConfig
+from algorithms.inr.rays import RaySet, domain_scale, make_ray_set, sample_points
+from algorithms.operators.base import resolve_device
+from algorithms.progress import Callback, IterationState, notify
+
+LrSchedule = Literal["constant", "cosine"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class FitSettings:
+    """Optimisation settings; the defaults are paper C §3.1 (the ``paper`` preset).
+
+    ``lam`` is λ of eq. 6 (data and lengths in the normalised units of ``ImplicitVolume``).
+    ``stratified`` jitters each sample inside its interval (an unbiased integral estimate);
+    ``lr_schedule="cosine"`` decays the learning rate to ``lr_final_fraction`` of its start.
+    ``compile`` runs the loss through ``torch.compile`` (fuses the sine layers; falls back to eager
+    execution when compilation fails, e.g. without a C++ compiler).
+    """
+
+    iterations: int = 4500
+    lam: float = 5e-4
+    batch_size: int = 512
+    samples: int = 256
+    learning_rate: float = 1e-4
+    stratified: bool = False
+    lr_schedule: LrSchedule = "constant"
+    lr_final_fraction: float = 0.05
+    seed: int = 0
+    report_every: int = 10
+    regulariser_eps: float = 1e-6
+    compile: bool = False
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "samples", "report_every"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.samples < 2 and self.lam > 0:
+            raise ValueError("the ray regulariser needs at least 2 samples per ray")
+        if self.lam < 0 or self.learning_rate <= 0 or self.regulariser_eps <= 0:
+            raise ValueError("lam must be >= 0, learning_rate and regulariser_eps > 0")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# The CPU preset (measured in benchmarks/bench_siren.py, docs/siren.md): fewer stratified samples,
+# a 10x larger learning rate with cosine decay, and larger batches reach the paper preset's
+# quality in a fraction of the network evaluations.
+PRESETS: dict[str, FitSettings] = {
+    "paper": FitSettings(),
+    "fast": FitSettings(
+        iterations=1500,
+        lam=5e-4,
+        batch_size=1024,
+        samples=48,
+        learning_rate=1e-3,
+        stratified=True,
+        lr_schedule="cosine",
+        compile=True,
+    ),
+}
+
+
+class ImplicitVolume:
+    """The fitted attenuation function in world coordinates: f(x) = value_scale * f_Θ(x / length_scale).
+
+    ``length_scale`` is the world length mapped to 1 (the largest half extent of the volume box,
+    so the box lies in (-1, 1)^d); ``value_scale`` turns network outputs into attenuation per
+    world unit.
+    """
+
+    def __init__(
+        self, model: Siren, length_scale: float, value_scale: float, grid: VolumeGrid
+    ) -> None:
+        self.model = model
+        self.length_scale = float(length_scale)
+        self.value_scale = float(value_scale)
+        self.grid = grid
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    @torch.no_grad()
+    def evaluate(self, points: np.ndarray | torch.Tensor, chunk: int = 65536) -> torch.Tensor:
+        """Attenuation at world points (..., d) -> (...), float32 on the model's device."""
+        pts = torch.as_tensor(points, dtype=torch.float32, device=self.device)
+        flat = pts.reshape(-1, pts.shape[-1]) / self.length_scale
+        out = torch.empty(flat.shape[0], dtype=torch.float32, device=self.device)
+        was_training = self.model.training
+        self.model.eval()
+        for start in range(0, flat.shape[0], chunk):
+            out[start : start + chunk] = self.model(flat[start : start + chunk])
+        self.model.train(was_training)
+        return (out * self.value_scale).reshape(pts.shape[:-1])
+
+    def sample(self, grid: VolumeGrid | None = None, upsample: int = 1) -> np.ndarray:
+        """The function at the voxel centres of ``grid`` (default: the reconstruction grid,
+        ``upsample`` times finer per axis over the same extent), float32 (ny, nx) / (nz, ny, nx)."""
+        if upsample < 1:
+            raise ValueError(f"upsample must be >= 1, got {upsample}")
+        grid = grid or self.grid
+        if upsample > 1:
+            grid = grid.with_shape(tuple(n * upsample for n in grid.shape))
+        axes = [grid.x_centers(), grid.y_centers()]
+        if grid.ndim == 3:
+            axes.append(grid.z_centers())
+        mesh = np.meshgrid(*axes[::-1], indexing="ij")  # array order (z,) y, x
+        points = np.stack(mesh[::-1], axis=-1)  # world (x, y[, z]) per voxel
+        return self.evaluate(points).cpu().numpy().astype(np.float32)
+
+    def config(self) -> dict[str, Any]:
+        """JSON-safe description sufficient to rebuild the function from its weights."""
+        return {
+            "network": self.model.config.to_dict(),
+            "length_scale": self.length_scale,
+            "value_scale": self.value_scale,
+            "grid": {"shape": list(self.grid.shape), "voxel_size": list(self.grid.voxel_size)},
+        }
+
+
+@dataclass
+class SirenResult:
+    """The fitted function, per-report convergence records and timing."""
+
+    function: ImplicitVolume
+    convergence: list[dict[str, float]] = field(default_factory=list)
+    iterations: int = 0
+    seconds: float = 0.0
+    stopped_early: bool = False
+
+    @property
+    def seconds_per_iteration(self) -> float:
+        return self.seconds / max(1, self.iterations)
+
+
+def ray_regulariser(values: torch.Tensor, delta: torch.Tensor, eps: float) -> torch.Tensor:
+    """R_i = δ^(-1/2) Σ_k sqrt|f(x_{k+1}) - f(x_k)| per ray (eq. 5), shape (B,).
+
+    sqrt(|Δ| + ε) - sqrt(ε) keeps the gradient finite at Δ = 0; rays that miss the box count 0.
+    """
+    diff = (values[:, 1:] - values[:, :-1]).abs()
+    root = torch.sqrt(diff + eps) - math.sqrt(eps)
+    inv_sqrt_delta = torch.where(delta > 0, delta.clamp_min(1e-30).rsqrt(), torch.zeros_like(delta))
+    return root.sum(dim=1) * inv_sqrt_delta
+
+
+def project(
+    model: Callable[[torch.Tensor], torch.Tensor], rays: RaySet, samples: int | torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Mid-point line integrals p_i = Σ_k f(x_k) δ (eq. 3) of ``rays``; also f(x_k) (B, N) and δ.
+
+    ``model`` maps normalised points (B, N, d) to values (B, N); ``samples`` is N (mid-points) or
+    per-ray sample offsets in interval units (see ``sample_points``). Lengths are normalised.
+    """
+    points, delta = sample_points(rays, samples)
+    values = model(points)
+    return values.sum(dim=1) * delta, values, delta
+
+
+def data_value_scale(data: np.ndarray) -> float:
+    """c with data / c of order 1 (half the largest line integral; 1 for empty data)."""
+    peak = float(np.max(np.abs(data))) if data.size else 0.0
+    return peak / 2.0 if peak > 0 and math.isfinite(peak) else 1.0
+
+
+def fit_siren(
+    geometry: Geometry,
+    data: np.ndarray | torch.Tensor,
+    *,
+    network: SirenConfig | None = None,
+    settings: FitSettings | None = None,
+    callback: Callback | None = None,
+    device: str | torch.device = "cpu",
+    rays: RaySet | None = None,
+) -> SirenResult:
+    """Fit f_Θ to line integrals ``data`` (shape ``geometry.data_shape``, world units) by minimising
+    eq. 6, (1/B) Σ (p_i - p̂_i)² + (λ/B) Σ R_i, over mini-batches of B rays with Adam.
+
+    Data are divided by c = max|p̂| / 2 and lengths by the domain scale s, so the network learns
+    g = f s / c of order 1 on (-1, 1)^d; the returned function undoes both. ``callback`` gets an
+    ``IterationState`` every ``settings.report_every`` iterations (True stops the fit early).
+    """
+    settings = settings or FitSettings()
+    dev = resolve_device(device)
+    data_np = np.asarray(
+        data.detach().cpu().numpy() if isinstance(data, torch.Tensor) else data, dtype=np.float64
+    )
+    if data_np.shape != tuple(geometry.data_shape):
+        raise ValueError(
+            f"data shape {data_np.shape} does not match the geometry's {tuple(geometry.data_shape)}"
+        )
+    if not np.all(np.isfinite(data_np)):
+        raise ValueError("data contain NaN or Inf")
+    network = network or SirenConfig(in_features=geometry.volume.ndim)
+    if network.in_features != geometry.volume.ndim:
+        network = replace(network, in_features=geometry.volume.ndim)
+    rays = rays if rays is not None else make_ray_set(geometry, dev)
+    if rays.count != data_np.size:
+        raise ValueError(f"{rays.count} rays but {data_np.size} measurements")
+
+    length_scale = domain_scale(geometry.volume)
+    data_scale = data_value_scale(data_np)
+    target = torch.as_tensor((data_np / data_scale).ravel(), dtype=torch.float32, device=dev)
+
+    generator = torch.Generator(device="cpu").manual_seed(settings.seed)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(settings.seed)
+        model = Siren(network).to(dev)
+    function = ImplicitVolume(model, length_scale, data_scale / length_scale, geometry.volume)
+    optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
+    schedule = _lr_factor(settings)
+    sample_gen = generator if settings.stratified else None
+    lam, eps = settings.lam, settings.regulariser_eps
+
+    def eager_loss(
+        origins: torch.Tensor,
+        directions: torch.Tensor,
+        t_near: torch.Tensor,
+        t_far: torch.Tensor,
+        offsets: torch.Tensor,
+        measured: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        predicted, values, delta = project(
+            model, RaySet(origins, directions, t_near, t_far), offsets
+        )
+        data_term = torch.mean((predicted - measured) ** 2)
+        if lam > 0:
+            reg = ray_regulariser(values, delta, eps).mean()
+            return data_term + lam * reg, data_term, reg
+        return data_term, data_term, torch.zeros_like(data_term)
+
+    step_loss: Callable[..., tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = eager_loss
+    if settings.compile:
+        step_loss = torch.compile(eager_loss, dynamic=False)
+    batch = min(settings.batch_size, rays.count)
+
+    records: list[dict[str, float]] = []
+    totals = {"loss": 0.0, "data": 0.0, "regulariser": 0.0}
+    order = torch.randperm(rays.count, generator=generator)
+    cursor, window = 0, 0
+    start = time.perf_counter()
+    result = SirenResult(function)
+    model.train()
+    for it in range(1, settings.iterations + 1):
+        # Rays are drawn without replacement within an epoch (paper: 4500 iterations = 150 epochs).
+        if cursor + batch > rays.count:
+            order, cursor = torch.randperm(rays.count, generator=generator), 0
+        index = order[cursor : cursor + batch].to(dev)
+        cursor += batch
+        sub = rays.subset(index)
+        offsets = _sample_offsets(batch, settings.samples, sample_gen, dev)
+        try:
+            loss, data_term, reg = step_loss(
+                sub.origins, sub.directions, sub.t_near, sub.t_far, offsets, target[index]
+            )
+        except Exception:  # noqa: BLE001 - a failed compilation falls back to eager execution
+            if step_loss is eager_loss:
+                raise
+            step_loss = eager_loss
+            loss, data_term, reg = step_loss(
+                sub.origins, sub.directions, sub.t_near, sub.t_far, offsets, target[index]
+            )
+        for group in optimiser.param_groups:
+            group["lr"] = settings.learning_rate * schedule(it)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+
+        totals["loss"] += float(loss.detach())
+        totals["data"] += float(data_term.detach())
+        totals["regulariser"] += float(reg.detach())
+        window += 1
+        if it % settings.report_every == 0 or it == settings.iterations:
+            record = {"iteration": float(it)} | {k: v / window for k, v in totals.items()}
+            record["residual"] = math.sqrt(record["data"])
+            record["seconds"] = time.perf_counter() - start
+            records.append(record)
+            totals = dict.fromkeys(totals, 0.0)
+            window = 0
+            state = IterationState(
+                iteration=it,
+                iterations=settings.iterations,
+                metrics={k: v for k, v in record.items() if k != "iteration"},
+                estimate=function.sample,
+                stage="siren",
+            )
+            if notify(callback, state):
+                result.stopped_early = it < settings.iterations
+                result.iterations = it
+                break
+        result.iterations = it
+    model.eval()
+    result.seconds = time.perf_counter() - start
+    result.convergence = records
+    return result
+
+
+def _sample_offsets(
+    rays: int, samples: int, generator: torch.Generator | None, device: torch.device
+) -> torch.Tensor:
+    """Sample positions in interval units, (rays, N): k + 1/2, or k + U(0, 1) when stratified."""
+    k = torch.arange(samples, dtype=torch.float32)
+    if generator is None:
+        offsets = (k + 0.5).expand(rays, samples)
+    else:
+        offsets = k + torch.rand((rays, samples), generator=generator, dtype=torch.float32)
+    return offsets.to(device)
+
+
+def _lr_factor(settings: FitSettings) -> Callable[[int], float]:
+    if settings.lr_schedule == "constant":
+        return lambda _it: 1.0
+    floor, n = settings.lr_final_fraction, settings.iterations
+
+    def cosine(it: int) -> float:
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * (it - 1) / max(1, n - 1)))
+
+    return cosine
