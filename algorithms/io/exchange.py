@@ -52,8 +52,8 @@ def write_data_exchange(
     final = Path(path)
     with atomic_write_path(final) as tmp, h5py.File(tmp, "w") as f:
         ex = f.create_group("exchange")
-        chunks = (1, *frames.shape[1:]) if not spectral else (1, 1, *frames.shape[2:])
-        ex.create_dataset("data", data=frames, chunks=chunks if frames.size else None)
+        # contiguous: a rows slab is then one strided read, not every projection-sized chunk
+        ex.create_dataset("data", data=frames)
         ex.create_dataset("theta", data=theta)
         if white is not None:
             ex.create_dataset("data_white", data=_as_frames(white, spectral))
