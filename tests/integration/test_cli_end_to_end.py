@@ -1,0 +1,148 @@
+"""A real ``tomoseg serve`` (embedded executor, SQLite): simulate -> submit FBP -> volume.h5, slabs, tus resume."""
+
+from __future__ import annotations
+
+import base64
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import pytest
+from integ_helpers import REPO, Proc, free_port, service_env, start_api
+
+from service.client import Client
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+
+
+def tomoseg(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=REPO,
+    )
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
+    root = tmp_path_factory.mktemp("serve")
+    env = service_env(
+        root / "data",
+        f"sqlite:///{root / 'store.db'}",
+        None,
+        TOMOSEG_SLAB_ROWS="8",
+        TOMOSEG_LOCAL_WORKERS="2",
+    )
+    port = free_port()
+    proc: Proc = start_api(env, port, root / "serve.log")
+    try:
+        yield f"http://127.0.0.1:{port}", root
+    finally:
+        proc.stop()
+
+
+def test_submit_fbp_with_wait_downloads_volume(server: tuple[str, Path]) -> None:
+    base, root = server
+    data = root / "sl.h5"
+    sim = tomoseg("simulate", "shepp_logan", "-o", str(data), "--size", "32", "--angles", "24")
+    assert sim.returncode == 0, sim.stderr
+    out = root / "out"
+    run = tomoseg(
+        "submit", str(data), "--algorithm", "fbp", "--server", base, "--wait", "-o", str(out)
+    )
+    assert run.returncode == 0, run.stderr
+    assert "volume.h5" in run.stdout and f"{base}/v1/jobs/" in run.stdout
+    with h5py.File(out / "volume.h5") as fh:
+        volume = fh["volume"][()]
+        attrs = {**fh.attrs, **fh["volume"].attrs}
+        assert attrs["algorithm"] == "fbp"
+    with h5py.File(root / "sl.truth.h5") as fh:
+        truth = fh["volume"][()]
+    assert volume.shape == truth.shape == (32, 32) and np.isfinite(volume).all()
+    assert np.corrcoef(volume.ravel(), truth.ravel())[0, 1] > 0.8
+    bad = tomoseg(
+        "submit", str(data), "--algorithm", "fbp", "--param", "no_such=1", "--server", base
+    )
+    assert bad.returncode == 2 and "no_such" in bad.stderr
+
+
+def test_parallel3d_fbp_split_in_slabs_matches_one_piece(server: tuple[str, Path]) -> None:
+    base, root = server
+    data = root / "sl3.h5"
+    sim = tomoseg("simulate", "shepp_logan_3d", "-o", str(data), "--size", "16", "--angles", "16")
+    assert sim.returncode == 0, sim.stderr
+    with Client(base) as client:
+        ds = client.upload(data)
+        job = client.submit(ds["id"], "fbp")
+        assert job["slabs"] == 2
+        done = client.wait(job["id"], timeout=120, poll=0.2)
+        assert done["state"] == "succeeded", done
+        client.download(job["id"], "volume.h5", root / "slabbed.h5")
+    from workers.params.classic import ENTRIES
+    from workers.pipelines.context import JobContext
+
+    entry = next(e for e in ENTRIES if e.name == "fbp")
+    from workers.catalog import load_pipeline
+
+    load_pipeline(entry)(JobContext(dataset_path=data, outdir=root / "whole"), entry.params())
+    with h5py.File(root / "slabbed.h5") as a, h5py.File(root / "whole" / "volume.h5") as b:
+        slabbed, whole = a["volume"][()], b["volume"][()]
+    assert slabbed.shape == whole.shape == (16, 16, 16)
+    np.testing.assert_allclose(slabbed, whole, atol=1e-5 * float(np.abs(whole).max()))
+
+
+def test_tus_upload_cut_mid_body_resumes(server: tuple[str, Path]) -> None:
+    base, root = server
+    path = root / "scan.h5"
+    rng = np.random.default_rng(3)
+    with h5py.File(path, "w") as fh:
+        fh["exchange/data"] = rng.random((16, 1, 4096), dtype=np.float32)
+        fh["exchange/theta"] = np.linspace(0, 180, 16, endpoint=False)
+    raw = path.read_bytes()
+    with Client(base) as client:
+        created = client.http.post(
+            "/v1/uploads",
+            headers={
+                "Tus-Resumable": "1.0.0",
+                "Upload-Length": str(len(raw)),
+                "Upload-Metadata": "filename " + base64.b64encode(b"scan.h5").decode(),
+            },
+        )
+        url = created.headers["location"]
+        # A raw socket announces the whole body, sends 40 % of it and drops the connection.
+        cut = int(len(raw) * 0.4)
+        host, port = base.removeprefix("http://").split(":")
+        with socket.create_connection((host, int(port))) as sock:
+            head = (
+                f"PATCH {url} HTTP/1.1\r\nHost: {host}\r\nTus-Resumable: 1.0.0\r\nUpload-Offset: 0\r\n"
+                f"Content-Type: application/offset+octet-stream\r\nContent-Length: {len(raw)}\r\n\r\n"
+            )
+            sock.sendall(head.encode() + raw[:cut])
+        offset = _wait_offset(client, url, cut)
+        assert 0 < offset <= cut
+        ds: dict[str, Any] = client.upload_resumable(path, upload_url=url)
+    import hashlib
+
+    assert ds["sha256"] == hashlib.sha256(raw).hexdigest()
+
+
+def _wait_offset(client: Client, url: str, expected: int) -> int:
+    import time
+
+    deadline = time.monotonic() + 10
+    offset = 0
+    while time.monotonic() < deadline:
+        offset = int(
+            client.http.head(url, headers={"Tus-Resumable": "1.0.0"}).headers["upload-offset"]
+        )
+        if offset >= expected:
+            break
+        time.sleep(0.1)
+    return offset
