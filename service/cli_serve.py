@@ -98,6 +98,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as exc:
         print(f"tomoseg submit: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if not args.file and not args.dataset:
+        print("tomoseg submit: give FILE or --dataset ID", file=sys.stderr)
+        return EXIT_BAD_INPUT
     api_key = args.api_key or os.environ.get("TOMOSEG_API_KEY")
     with Client(args.server, api_key=api_key) as client:
         try:
