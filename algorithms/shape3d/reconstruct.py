@@ -1,0 +1,355 @@
+"""Shape from projections (paper B §4): deform template surfaces and fit attenuations to the data.
+
+Objective (eq. 12, terms averaged as in the authors' code so that the defaults are size-free):
+
+    E(V, mu) = mean_valid (p(V, mu) - p_hat)^2 + alpha E_lap + beta E_edge + gamma E_flat
+               (+ kappa E_nest for nested parts)
+
+with p the mesh projection (``projector.py``), E_lap/E_edge/E_flat of eq. 9-11 (``losses.py``)
+and E_nest the one-sided penalty that keeps an inner part inside its outer part. Pixels whose
+rays cross the mesh an odd number of times are excluded and counted. Vertices live in the
+normalised domain (-1, 1)^3 (half the detector's field of view is 1), so learning rates and
+weights do not depend on the units; attenuations are fitted per unit of that domain and converted
+back to the geometry's units at the end.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from algorithms.geometry import Cone3D, Parallel3D
+from algorithms.operators.base import resolve_device
+from algorithms.progress import Callback, IterationState, notify
+from algorithms.shape3d.largesteps import AdamUniform, SmoothingSystem
+from algorithms.shape3d.losses import (
+    MeshStructure,
+    edge_term,
+    flatten_term,
+    laplacian_term,
+    nesting_penalty,
+    nesting_violations,
+)
+from algorithms.shape3d.mesh import MeshPart, concat_parts, remesh, split_vertices, template
+from algorithms.shape3d.projector import MeshProjector, MeshTopology
+
+Template = Literal["sphere", "torus", "nested"]
+Optimizer = Literal["adam", "largesteps"]
+
+
+@dataclass(frozen=True)
+class ShapeOptions:
+    """Options of :func:`reconstruct_shape` (defaults: paper B §5.1)."""
+
+    template: Template = "sphere"
+    radius: float = 0.4
+    iterations: int = 500
+    learning_rate: float = 0.01
+    lr_halve_at: int = 400
+    laplacian: float = 10.0  # alpha
+    edge: float = 4.0  # beta, from {1, 2, 4, 8, 16, 32}
+    flatten: float = 0.01  # gamma
+    nesting: float = 1000.0  # kappa, weight of the non-intersection penalty
+    nesting_margin_px: float = 1.0
+    optimizer: Optimizer = "adam"
+    smoothing: float = 20.0  # lambda of M = I + lambda L ("large steps")
+    remesh_at: tuple[int, ...] = (60, 120, 180)
+    target_faces: int = 20000  # after the first remesh (the paper's final meshes: 18-21k)
+    estimate_attenuation: bool = True
+    attenuations: tuple[float, ...] | None = None  # initial mu per label >= 1 (geometry units)
+    max_candidates: int = 4_000_000
+
+
+@dataclass
+class ShapeResult:
+    """Fitted surfaces (world units) with attenuations per label and the optimisation record."""
+
+    parts: list[MeshPart]
+    attenuations: dict[int, float]  # label -> mu (per unit length of the geometry's units)
+    convergence: list[dict[str, float]]
+    events: list[dict] = field(default_factory=list)  # remeshes and nesting checks
+    projections: np.ndarray | None = None
+    broken_pixels: int = 0
+    seconds: float = 0.0
+
+    def volumes(self) -> dict[int, float]:
+        """Volume of the material of each label: its surface's volume minus the parts inside it."""
+        vol: dict[int, float] = {}
+        for p in self.parts:
+            vol[p.inside] = vol.get(p.inside, 0.0) + p.volume
+            if p.outside:
+                vol[p.outside] = vol.get(p.outside, 0.0) - p.volume
+        return vol
+
+
+def normalisation_scale(geometry: Parallel3D | Cone3D) -> float:
+    """World length of 1 normalised unit: half the detector's field of view at the rotation axis."""
+    row_sp, col_sp = geometry.det_spacing
+    half = 0.5 * min(geometry.det_cols * col_sp, geometry.det_rows * row_sp)
+    if isinstance(geometry, Cone3D):
+        half /= geometry.magnification
+    return float(half)
+
+
+def _mesh_tensors(parts: list[MeshPart], device: torch.device, dtype: torch.dtype):  # noqa: ANN202
+    v, f, labels, vpart = concat_parts(parts)
+    faces = torch.as_tensor(f, device=device)
+    return (
+        torch.as_tensor(v, dtype=dtype, device=device),
+        faces,
+        torch.as_tensor(labels, device=device),
+        vpart,
+        MeshTopology.from_faces(faces),
+        MeshStructure.build(torch.as_tensor(f), len(v)).to(device, dtype),
+    )
+
+
+def _nested_pairs(parts: list[MeshPart]) -> list[tuple[int, int]]:
+    """(inner, outer) part indices: the inner part's outside label is the outer part's inside."""
+    return [
+        (i, j)
+        for i, pi in enumerate(parts)
+        for j, pj in enumerate(parts)
+        if i != j and pi.outside != 0 and pi.outside == pj.inside
+    ]
+
+
+def reconstruct_shape(
+    data: np.ndarray | torch.Tensor,
+    geometry: Parallel3D | Cone3D,
+    options: ShapeOptions | None = None,
+    *,
+    initial_parts: list[MeshPart] | None = None,
+    device: str = "cpu",
+    callback: Callback | None = None,
+) -> ShapeResult:
+    """Fit closed surfaces and their attenuations to projections ``data`` (angles, rows, cols).
+
+    Update rule: Adam on vertex positions (or on u = (I + lambda L) x with ``optimizer=
+    "largesteps"``) and on the attenuations, learning rate halved at ``lr_halve_at``; remeshing
+    (ACVD, isotropic) at ``remesh_at``, the first to ``target_faces``, later ones at the current
+    resolution (repair); the vertex optimiser's state is reset at each remesh (vertices are new),
+    the attenuations' state is kept. ``initial_parts`` (normalised coordinates) overrides the
+    template. The callback gets ``residual`` (relative data misfit), ``objective``, ``broken``.
+    """
+    opt = options or ShapeOptions()
+    dev = resolve_device(device)
+    dtype = torch.float32
+    start = time.perf_counter()
+    scale = normalisation_scale(geometry)
+    y = torch.as_tensor(np.asarray(data, dtype=np.float32), device=dev)
+    if tuple(y.shape) != tuple(geometry.data_shape):
+        raise ValueError(
+            f"data shape {tuple(y.shape)} does not match the geometry {geometry.data_shape}"
+        )
+    projector = MeshProjector(geometry, device=dev, max_candidates=opt.max_candidates)
+    parts = initial_parts if initial_parts is not None else template(opt.template, opt.radius)
+    n_labels = max(max(p.inside, p.outside) for p in parts) + 1
+    y_norm = float(torch.linalg.vector_norm(y))
+
+    x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
+
+    def project(xn: torch.Tensor, mu_n: torch.Tensor):  # noqa: ANN202
+        weights = (mu_n[labels[:, 0]] - mu_n[labels[:, 1]]) / scale
+        return projector(xn * scale, faces, weights, topo)
+
+    # Attenuations in normalised units (mu * scale): least squares on the template's projections.
+    if opt.attenuations is not None:
+        mu0 = np.concatenate([[0.0], np.asarray(opt.attenuations, dtype=np.float64)]) * scale
+    else:
+        mu0 = np.concatenate([[0.0], np.ones(n_labels - 1)]) * scale
+    if opt.estimate_attenuation:
+        mu0 = _least_squares_attenuations(project, x, y, n_labels, dev, dtype, fallback=mu0)
+    mu_free = torch.tensor(mu0[1:], dtype=dtype, device=dev, requires_grad=True)
+    zero = torch.zeros(1, dtype=dtype, device=dev)
+    mu_opt = torch.optim.Adam([mu_free], lr=opt.learning_rate)
+
+    margin = opt.nesting_margin_px * min(geometry.det_spacing) / scale
+    if isinstance(geometry, Cone3D):
+        margin /= geometry.magnification
+    pairs = _nested_pairs(parts)
+    events: list[dict] = []
+
+    def new_vertex_optimiser(x_now: torch.Tensor):  # noqa: ANN202
+        if opt.optimizer == "largesteps":
+            system = SmoothingSystem(struct.edges.cpu().numpy(), x_now.shape[0], opt.smoothing)
+            u = system.to_u(x_now).requires_grad_(True)
+            return u, system, AdamUniform([u], lr=current_lr)
+        xv = x_now.detach().clone().requires_grad_(True)
+        return xv, None, torch.optim.Adam([xv], lr=current_lr)
+
+    def vertices_of(var: torch.Tensor, system: SmoothingSystem | None) -> torch.Tensor:
+        return system.solve(var) if system is not None else var
+
+    current_lr = opt.learning_rate
+    var, system, v_opt = new_vertex_optimiser(x)
+    records: list[dict[str, float]] = []
+    broken = 0
+    last_proj: torch.Tensor | None = None
+    for it in range(1, opt.iterations + 1):
+        if it == opt.lr_halve_at + 1:
+            current_lr *= 0.5
+            for o in (v_opt, mu_opt):
+                for g in o.param_groups:
+                    g["lr"] = current_lr
+        if it - 1 in opt.remesh_at and it > 1:
+            xs = vertices_of(var, system).detach()
+            parts, info = _remesh_parts(
+                parts, xs.cpu().double().numpy(), it - 1, opt, first=(it - 1) == min(opt.remesh_at)
+            )
+            events.append(info)
+            x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
+            var, system, v_opt = new_vertex_optimiser(x)
+            if pairs:
+                events.append(_check_nesting(parts, pairs, it - 1))
+
+        t0 = time.perf_counter()
+        v_opt.zero_grad(set_to_none=True)
+        mu_opt.zero_grad(set_to_none=True)
+        xv = vertices_of(var, system)
+        mu_n = torch.cat([zero, mu_free])
+        out = project(xv, mu_n)
+        valid = ~out.broken
+        resid = (out.projections - y)[valid]
+        data_term = resid.square().mean()
+        lap = laplacian_term(xv, struct) if opt.laplacian else zero.sum()
+        edg = edge_term(xv, struct) if opt.edge else zero.sum()
+        flt = flatten_term(xv, struct) if opt.flatten else zero.sum()
+        nest = zero.sum()
+        if pairs and opt.nesting:
+            for i, j in pairs:
+                vi = torch.as_tensor(np.nonzero(vpart == i)[0], device=dev)
+                vj = torch.as_tensor(np.nonzero(vpart == j)[0], device=dev)
+                fi = torch.as_tensor(parts[i].faces, device=dev)
+                fj = torch.as_tensor(parts[j].faces, device=dev)
+                nest = nest + nesting_penalty(xv[vi], xv[vj], fi, fj, margin)
+        loss = (
+            data_term
+            + opt.laplacian * lap
+            + opt.edge * edg
+            + opt.flatten * flt
+            + opt.nesting * nest
+        )
+        t1 = time.perf_counter()
+        loss.backward()
+        t2 = time.perf_counter()
+        v_opt.step()
+        mu_opt.step()
+        with torch.no_grad():
+            mu_free.clamp_(min=0.0)
+        broken = out.num_broken
+        with torch.no_grad():
+            residual = float(torch.linalg.vector_norm(out.projections.detach() - y)) / max(
+                y_norm, 1e-30
+            )
+        last_proj = out.projections.detach()
+        rec = {
+            "iteration": float(it),
+            "residual": residual,
+            "objective": float(loss.detach()),
+            "data": float(data_term.detach()),
+            "laplacian": float(lap.detach()),
+            "edge": float(edg.detach()),
+            "flatten": float(flt.detach()),
+            "nesting": float(nest.detach()),
+            "broken": float(broken),
+            "faces": float(faces.shape[0]),
+            "lr": current_lr,
+            "seconds_forward": t1 - t0,
+            "seconds_backward": t2 - t1,
+        }
+        for k, m in enumerate(mu_free.detach().cpu().tolist(), start=1):
+            rec[f"mu_{k}"] = m / scale
+        records.append(rec)
+        stop = notify(
+            callback,
+            IterationState(
+                iteration=it,
+                iterations=opt.iterations,
+                metrics={k: rec[k] for k in ("residual", "objective", "broken", "faces")},
+                stage="shape3d",
+            ),
+        )
+        if stop:
+            break
+
+    final_vertices = vertices_of(var, system).detach().cpu().double().numpy()
+    parts = split_vertices(parts, final_vertices)
+    if pairs:
+        events.append(_check_nesting(parts, pairs, len(records)))
+    mu_final = {k: float(m) / scale for k, m in enumerate(mu_free.detach().cpu().tolist(), start=1)}
+    world = [p.scaled(scale) for p in parts]
+    return ShapeResult(
+        parts=world,
+        attenuations=mu_final,
+        convergence=records,
+        events=events,
+        projections=None if last_proj is None else last_proj.cpu().numpy(),
+        broken_pixels=broken,
+        seconds=time.perf_counter() - start,
+    )
+
+
+def _least_squares_attenuations(project, x, y, n_labels, dev, dtype, fallback):  # noqa: ANN001, ANN202
+    """mu minimising ||sum_m mu_m P_m - y||^2 over the template's per-label projections P_m."""
+    with torch.no_grad():
+        basis = []
+        for m in range(1, n_labels):
+            mu = torch.zeros(n_labels, dtype=dtype, device=dev)
+            mu[m] = 1.0
+            basis.append(project(x, mu).projections.reshape(-1).double())
+        a = torch.stack(basis, dim=1)
+        if float(a.abs().sum()) == 0.0:
+            return fallback
+        sol = torch.linalg.lstsq(a, y.reshape(-1, 1).double()).solution.squeeze(1)
+        sol = sol.clamp(min=0.0).cpu().numpy()
+    if not np.all(np.isfinite(sol)) or sol.sum() == 0:
+        return fallback
+    return np.concatenate([[0.0], sol])
+
+
+def _remesh_parts(
+    parts: list[MeshPart], vertices: np.ndarray, iteration: int, opt: ShapeOptions, first: bool
+) -> tuple[list[MeshPart], dict]:
+    current = split_vertices(parts, vertices)
+    areas = [_area(p) for p in current]
+    total = sum(areas) or 1.0
+    out: list[MeshPart] = []
+    info: dict = {"event": "remesh", "iteration": iteration, "parts": []}
+    for p, area in zip(current, areas, strict=True):
+        target = max(320, int(round(opt.target_faces * area / total))) if first else len(p.faces)
+        nv, nf, ok = remesh(p.vertices, p.faces, target)
+        out.append(replace(p, vertices=nv, faces=nf))
+        info["parts"].append({"faces_before": len(p.faces), "faces_after": len(nf), "ok": ok})
+    return out, info
+
+
+def _area(p: MeshPart) -> float:
+    tri = p.vertices[p.faces]
+    return float(
+        0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    )
+
+
+def _check_nesting(parts: list[MeshPart], pairs: list[tuple[int, int]], iteration: int) -> dict:
+    checks = []
+    for i, j in pairs:
+        v = nesting_violations(
+            (parts[i].vertices, parts[i].faces), (parts[j].vertices, parts[j].faces)
+        )
+        checks.append({"inner": i, "outer": j, **v, "ok": not any(v.values())})
+    return {
+        "event": "nesting_check",
+        "iteration": iteration,
+        "pairs": checks,
+        "ok": all(c["ok"] for c in checks),
+    }
+
+
+def relative_volume_error(estimate: float, truth: float) -> float:
+    return abs(estimate - truth) / truth if truth else math.inf
