@@ -58,11 +58,13 @@ class ALM:
         """Mask of vertices on the domain boundary (never moved)."""
         return boundary_mask(self.vertices, self.half_extent)
 
-    def interface_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def interface_edges(
+        self, neighbours: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Directed interface half-edges (a, b) with label ``left`` on their left, ``right`` on the
         right (-1 = outside the domain): arrays (E, 2), (E,), (E,). Domain-boundary edges of
         non-background triangles are included, so every label's region is closed."""
-        return interface_edges(self.triangles, self.labels)
+        return interface_edges(self.triangles, self.labels, neighbours)
 
     def interface_vertices(self) -> np.ndarray:
         """Mask of vertices on at least one interface edge between two labels of the domain."""
@@ -123,18 +125,25 @@ def edge_table(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def interface_edges(
-    triangles: np.ndarray, labels: np.ndarray
+    triangles: np.ndarray, labels: np.ndarray, neighbours: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Interface half-edges (a, b), left labels, right labels (-1 outside); ``neighbours`` (F, 3)
+    (triangle across edge j, -1 on the boundary) skips rebuilding the adjacency."""
     n_tri = len(triangles)
-    half, twin = edge_table(triangles)
-    own = np.tile(labels, 3)
-    other = np.where(twin >= 0, own[np.maximum(twin, 0)], -1)
-    # each inner interface edge once (the half-edge with the smaller index); boundary edges of
-    # labelled triangles close their regions
-    inner = (twin >= 0) & (own != other) & (np.arange(3 * n_tri) < twin)
-    outer = (twin < 0) & (own != 0)
-    keep = inner | outer
-    return half[keep], own[keep], other[keep]
+    if neighbours is None:
+        _half, twin = edge_table(triangles)
+        neighbours = np.where(twin >= 0, twin % max(n_tri, 1), -1).reshape(3, n_tri).T
+    own = np.repeat(labels[:, None], 3, axis=1)
+    other = np.where(neighbours >= 0, labels[np.maximum(neighbours, 0)], -1)
+    tri_index = np.arange(n_tri)[:, None]
+    # each inner interface edge once (from the triangle with the smaller index); boundary edges
+    # of labelled triangles close their regions
+    inner = (neighbours >= 0) & (own != other) & (tri_index < neighbours)
+    outer = (neighbours < 0) & (own != 0)
+    t_idx, j_idx = np.nonzero(inner | outer)
+    a = triangles[t_idx, j_idx]
+    b = triangles[t_idx, (j_idx + 1) % 3]
+    return np.stack([a, b], axis=1), own[t_idx, j_idx], other[t_idx, j_idx]
 
 
 def regular_mesh(

@@ -6,15 +6,13 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from algorithms.dalm.alm import ALM, regular_mesh
+from algorithms.dalm.alm import ALM, edge_table, regular_mesh, triangle_areas
 from algorithms.dalm.projection import PARALLEL, DetectorModel, triangle_system_matrix
 from algorithms.progress import Callback, IterationState, notify
 
 
 def graph_incidence(triangles: np.ndarray, weight: float) -> sp.csr_matrix:
     """K (eq. 12): one row per pair of adjacent triangles, +weight and -weight in their columns."""
-    from algorithms.dalm.alm import edge_table
-
     n_tri = len(triangles)
     _half, twin = edge_table(triangles)
     own = np.arange(3 * n_tri)
@@ -84,25 +82,45 @@ def mesh_fbp(
 
 
 def kmeans_1d(
-    values: np.ndarray, clusters: int, weights: np.ndarray | None = None, iterations: int = 100
+    values: np.ndarray,
+    clusters: int,
+    weights: np.ndarray | None = None,
+    iterations: int = 100,
+    fixed_zero: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Lloyd's k-means on scalars (area-weighted); returns (label per value ordered by increasing
+    """Lloyd's k-means on scalars (weighted); returns (label per value ordered by increasing
     centre, centres). Started from quantiles and from an even spread over the value range, the
     run with the smaller weighted inertia wins (quantile starts alone fall into a local optimum
-    when the background dominates)."""
+    when the background dominates). ``fixed_zero`` pins the first centre at 0 (known background)
+    and spreads the others over the values that are not background."""
     weights = np.ones_like(values) if weights is None else weights
     lo, hi = np.percentile(values, [0.5, 99.5])
-    starts = [
-        np.quantile(values, (np.arange(clusters) + 0.5) / clusters),
-        np.linspace(lo, hi, clusters),
-    ]
+    if fixed_zero:
+        fg = values[values > 0.2 * hi]
+        lo_fg = float(np.percentile(fg, 1)) if len(fg) else 0.5 * hi
+        starts = [
+            np.concatenate([[0.0], np.linspace(lo_fg, hi, clusters - 1)]),
+            np.concatenate(
+                [
+                    [0.0],
+                    np.quantile(
+                        fg if len(fg) else values, (np.arange(clusters - 1) + 0.5) / (clusters - 1)
+                    ),
+                ]
+            ),
+        ]
+    else:
+        starts = [
+            np.quantile(values, (np.arange(clusters) + 0.5) / clusters),
+            np.linspace(lo, hi, clusters),
+        ]
     best: tuple[float, np.ndarray, np.ndarray] | None = None
     for centres in starts:
         labels = np.zeros(len(values), dtype=np.int64)
         for _ in range(iterations):
             labels = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
             new = centres.copy()
-            for k in range(clusters):
+            for k in range(1 if fixed_zero else 0, clusters):
                 sel = labels == k
                 if np.any(sel):
                     new[k] = np.average(values[sel], weights=weights[sel])
@@ -136,13 +154,7 @@ def initial_alm(
     into ``materials`` labels (lowest cluster = background, label 0). Returns (ALM, nu)."""
     vertices, triangles, half = regular_mesh(shape, edge_length)
     system = triangle_system_matrix(vertices, triangles, det)
-    areas = np.abs(
-        0.5
-        * np.cross(
-            vertices[triangles[:, 1]] - vertices[triangles[:, 0]],
-            vertices[triangles[:, 2]] - vertices[triangles[:, 0]],
-        )
-    )
+    areas = np.abs(triangle_areas(vertices, triangles))
     flat = data.ravel().astype(np.float64)
     if method == "tv":
         nu = graph_tv(system, graph_incidence(triangles, alpha), flat, iterations, callback)
@@ -150,7 +162,19 @@ def initial_alm(
         nu = mesh_fbp(system, areas, data.astype(np.float64), det)
     else:
         raise ValueError(f"init must be 'tv', 'fbp' or 'circle', got {method!r}")
-    labels, centres = kmeans_1d(nu, materials, weights=areas)
+    # cluster the flat parts only: triangles straddling an edge hold partial-volume values that
+    # otherwise form clusters of their own (and merge two real materials into one)
+    _half, twin = edge_table(triangles)
+    n_tri = len(triangles)
+    nbr = np.where(twin >= 0, twin % n_tri, -1).reshape(3, n_tri).T
+    variation = np.where(nbr >= 0, np.abs(nu[:, None] - nu[np.maximum(nbr, 0)]), 0.0).max(axis=1)
+    flat_part = variation <= 0.15 * max(float(np.percentile(nu, 99)), 1e-12)
+    if flat_part.sum() < materials:
+        flat_part[:] = True
+    _flat_labels, centres = kmeans_1d(
+        nu[flat_part], materials, weights=areas[flat_part], fixed_zero=True
+    )
+    labels = np.argmin(np.abs(nu[:, None] - centres[None, :]), axis=1).astype(np.int64)
     attenuations = centres.copy()
     attenuations[0] = 0.0
     return ALM(vertices, triangles, labels, attenuations, half), nu

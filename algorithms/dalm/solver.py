@@ -84,7 +84,12 @@ def estimate_attenuations(
 
 
 def interface_forces(
-    alm: ALM, residual_sum_at: np.ndarray, tau: float, lam: float, scale: float
+    alm: ALM,
+    residual_sum_at: np.ndarray,
+    tau: float,
+    lam: float,
+    scale: float,
+    interface: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Displacements of interface vertices by paper A eq. 7.
 
@@ -94,10 +99,11 @@ def interface_forces(
     junctions (three or more labels) get the resultant of their edges' normals. lambda * kappa N
     is the discrete length gradient: the sum over interface edges of the unit vectors leaving the
     vertex over half their summed length (Frenet curvature for two edges, Young's balance at
-    junctions). ``scale`` = 1 / (angles * mu_max^2) normalises the data term (the energy's
-    first term divided by angles * mu_max^2), so tau and lambda are unit-free.
+    junctions). Each edge's push is divided by its jump squared (a diagonal preconditioner: the
+    residual becomes a chord-length error) and ``scale`` = 1 / angles averages over angles, so
+    tau and lambda are unit-free and every interface moves at the same rate.
     Returns (vertex indices, displacements (K, 2), mean |displacement| before tau)."""
-    edges, left, right = alm.interface_edges()
+    edges, left, right = interface if interface is not None else alm.interface_edges()
     inner = right >= 0
     edges, left, right = edges[inner], left[inner], right[inner]
     n_vert = len(alm.vertices)
@@ -109,7 +115,12 @@ def interface_forces(
     unit = vec / np.maximum(length, 1e-12)[:, None]
     normal = np.stack([unit[:, 1], -unit[:, 0]], axis=1)  # right of a -> b: out of the left label
     jump = alm.attenuations[left] - alm.attenuations[right]
-    weighted = (jump * length)[:, None] * normal
+    # per-interface preconditioning: jump * R / jump^2 is the chord error R / jump, so every
+    # interface converges at the same rate whatever its contrast (|jump| floored at a quarter of
+    # the largest attenuation so near-equal materials do not explode)
+    floor = 0.25 * float(np.max(np.abs(alm.attenuations)))
+    gain = jump / np.maximum(jump**2, floor**2)
+    weighted = (gain * length)[:, None] * normal
     push = np.zeros((n_vert, 2))
     weight = np.zeros(n_vert)
     tangent = np.zeros((n_vert, 2))
@@ -253,18 +264,20 @@ def dalm(
     calm = 0
     for it in range(1, params.max_iterations + 1):
         t1 = time.perf_counter()
-        edges, left, right = alm.interface_edges()
+        topo = dsc.build_topology(alm)
+        edges, left, right = alm.interface_edges(topo.neighbours)
         per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
         alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
         estimate = np.tensordot(alm.attenuations, per_label, axes=1)
         residual = data - estimate
-        topo = dsc.build_topology(alm)
         r_sum = np.zeros(len(alm.vertices))
         movable = np.nonzero(topo.interface & ~topo.boundary)[0]
         r_sum[movable] = sample_residual_sum(alm.vertices[movable], residual, det)
         mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
         scale = 1.0 / (n_angles * mu_max**2)
-        verts, disp, magnitude = interface_forces(alm, r_sum, params.tau, params.lam, scale)
+        verts, disp, magnitude = interface_forces(
+            alm, r_sum, params.tau, params.lam, 1.0 / n_angles, (edges, left, right)
+        )
         keep = ~topo.boundary[verts]
         verts, disp = verts[keep], disp[keep]
         cap = params.max_step * params.l1

@@ -42,7 +42,9 @@ def test_circle_rasterises_to_a_disk():
 
 def test_non_interface_operations_keep_labels_exact(rng):
     alm = circle_alm((48, 48), 4.0, 0.5)
-    alm.vertices[~alm.boundary_vertices()] += rng.uniform(-0.8, 0.8, (int((~alm.boundary_vertices()).sum()), 2))
+    alm.vertices[~alm.boundary_vertices()] += rng.uniform(
+        -0.8, 0.8, (int((~alm.boundary_vertices()).sum()), 2)
+    )
     raster = alm.rasterize((96, 96))
     interface = _interface_geometry(alm)
     params = dsc.DSCParams(edge_length=1.5)  # makes the 4 px mesh "long": splits everywhere
@@ -74,11 +76,20 @@ def test_random_deformations_keep_every_invariant(seed):
         topo = dsc.build_topology(alm)
         movers = np.nonzero(topo.interface & ~topo.boundary)[0]
         grow = 1.0 if step < 12 else -1.0
-        radial = alm.vertices[movers] / np.maximum(np.linalg.norm(alm.vertices[movers], axis=1, keepdims=True), 1e-9)
+        radial = alm.vertices[movers] / np.maximum(
+            np.linalg.norm(alm.vertices[movers], axis=1, keepdims=True), 1e-9
+        )
         disp = rng.normal(0.0, 1.5, (len(movers), 2)) + grow * radial
         # every sub-step is checked: moves, fix, resize
         remaining = np.ascontiguousarray(disp)
-        dsc._move_kernel(alm.vertices, alm.triangles, topo.star_ptr, topo.star_idx, movers.astype(np.int64), remaining)
+        dsc._move_kernel(
+            alm.vertices,
+            alm.triangles,
+            topo.star_ptr,
+            topo.star_idx,
+            movers.astype(np.int64),
+            remaining,
+        )
         _assert_valid(alm, f"move {step}")
         dsc.fix(alm, params)
         _assert_valid(alm, f"fix {step}")

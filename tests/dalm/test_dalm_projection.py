@@ -56,7 +56,9 @@ def test_alm_projection_equals_exact_polygon_integrals(rng, kind):
     # reference: every labelled triangle as an exact polygon in world units
     pixel = geometry.volume.voxel_size[0]
     shapes = [
-        Polygon(vertices=tuple(map(tuple, alm.vertices[t] * pixel)), value=alm.attenuations[lab] / pixel)
+        Polygon(
+            vertices=tuple(map(tuple, alm.vertices[t] * pixel)), value=alm.attenuations[lab] / pixel
+        )
         for t, lab in zip(alm.triangles, alm.labels, strict=True)
         if lab > 0
     ]

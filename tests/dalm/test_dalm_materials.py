@@ -1,0 +1,84 @@
+"""Several materials (2, 3, 4 and 6 labels): attenuations recovered within 2% on noise-free data."""
+
+import numpy as np
+import pytest
+
+from algorithms.dalm import DALMParams, dalm
+from algorithms.dalm.init import kmeans_1d
+from algorithms.dalm.solver import estimate_attenuations
+from algorithms.geometry import Fan2D, Parallel2D, VolumeGrid
+from algorithms.metrics import dice
+from algorithms.phantoms.labelled import LabelledPhantom, PhantomBuilder, disk
+from algorithms.simulate import simulate_dataset
+
+
+def _disks(materials: int) -> LabelledPhantom:
+    """materials - 1 disks of distinct attenuations on a circle (one centred disk for two)."""
+    count = materials - 1
+    mats = {f"m{k}": 0.4 + 0.6 * k / max(count - 1, 1) for k in range(count)}
+    b = PhantomBuilder(f"disks{materials}", mats)
+    for k in range(count):
+        t = np.pi / 2 + 2 * np.pi * k / count
+        x, y = (0.5 * np.cos(t), 0.5 * np.sin(t)) if count > 1 else (0.0, 0.0)
+        b.add(disk(float(x), float(y), 0.25 if count < 5 else 0.22), f"m{k}")
+    return b.build()
+
+
+def test_normal_equations_recover_known_attenuations(rng):
+    per_label = rng.uniform(0, 1, (4, 10, 12))
+    mu = np.array([0.0, 0.3, 0.7, 1.1])
+    data = np.tensordot(mu, per_label, axes=1)
+    fixed = np.array([True, False, False, False])
+    np.testing.assert_allclose(
+        estimate_attenuations(per_label, data, np.zeros(4), fixed), mu, atol=1e-10
+    )
+    # non-negative even when the unconstrained solution is not
+    neg = estimate_attenuations(per_label, -data, np.zeros(4), fixed)
+    assert np.all(neg >= 0)
+
+
+def test_kmeans_with_known_background_finds_close_materials(rng):
+    values = np.concatenate([np.zeros(2000), rng.normal(1.0, 0.02, 60), rng.normal(1.35, 0.02, 60)])
+    labels, centres = kmeans_1d(values, 3, fixed_zero=True)
+    np.testing.assert_allclose(centres, [0.0, 1.0, 1.35], atol=0.02)
+    assert len(np.unique(labels)) == 3
+
+
+@pytest.mark.parametrize("materials", [2, 3, 4, 6])
+def test_attenuations_within_two_percent(materials):
+    n = 128
+    geometry = Parallel2D(
+        angles=tuple(np.linspace(0.0, np.pi, 30, endpoint=False)),
+        det_count=n,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
+    )
+    sim = simulate_dataset(_disks(materials), geometry, seed=0)
+    result = dalm(sim.data, geometry, DALMParams(materials=materials))
+    truth = np.asarray(sim.attenuations, dtype=np.float64)
+    assert result.alm.num_labels == materials
+    rel = np.abs(result.alm.attenuations[1:] - truth[1:]) / truth[1:]
+    assert rel.max() < 0.02, rel
+    labels = result.alm.rasterize((n, n))
+    for label in range(1, materials):
+        assert dice(labels, sim.labels, label) > 0.95
+
+
+def test_fan_beam_and_world_units():
+    """Fan beam, voxel size 0.5 mm: attenuations come back per mm."""
+    n = 96
+    geometry = Fan2D(
+        angles=tuple(np.linspace(0.0, 2 * np.pi, 30, endpoint=False)),
+        det_count=140,
+        det_spacing=0.5,
+        source_origin=96.0,
+        origin_detector=48.0,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(0.5, 0.5)),
+    )
+    sim = simulate_dataset(_disks(3), geometry, seed=0)
+    result = dalm(sim.data, geometry, DALMParams(materials=3))
+    per_mm = result.alm.attenuations / 0.5
+    truth = np.asarray(sim.attenuations, dtype=np.float64)
+    rel = np.abs(per_mm[1:] - truth[1:]) / truth[1:]
+    assert rel.max() < 0.03, rel
+    labels = result.alm.rasterize((n, n))
+    assert min(dice(labels, sim.labels, k) for k in (1, 2)) > 0.95
