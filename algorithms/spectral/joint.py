@@ -9,6 +9,7 @@ u of shape (bins, ny, nx); sinograms p are (bins, angles, detector).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -79,6 +80,10 @@ class _Batched(LinearOperator):
         return self.op.norm()
 
 
+def _snapshot(x: torch.Tensor) -> Callable[[], torch.Tensor]:
+    return lambda: x
+
+
 def sirt_bins(
     projector: LinearOperator,
     sinograms: torch.Tensor,
@@ -104,9 +109,8 @@ def sirt_bins(
             x.clamp_(min=0.0)
         rel = float(torch.linalg.vector_norm(residual)) / norm_p
         records.append({"iteration": it, "residual": rel})
-        current = x
         state = IterationState(
-            it, iterations, {"residual": rel}, estimate=lambda: current, stage="sirt"
+            it, iterations, {"residual": rel}, estimate=_snapshot(x), stage="sirt"
         )
         if notify(callback, state):
             break

@@ -1,0 +1,127 @@
+"""Parameters and catalogue entries of the spectral jobs: ``spectral`` (classify) and ``spectral-calibrate`` (torch-free)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from workers.params.base import AlgorithmEntry, AlgorithmParams
+
+PIPELINE = "workers.pipelines.spectral:run"
+VERSION = "1.0.0"
+Regularizer = Literal["linf_vtv", "tnv", "tv", "sirt"]
+
+# lambda per regulariser when none is given: the best mean-correlation weights of our benchmark
+# (benchmarks/bench_spectral.py, 7 projections, sigma = 0.05); SIRT ignores it.
+DEFAULT_LAMBDA: dict[str, float] = {"linf_vtv": 30.0, "tnv": 30.0, "tv": 30.0, "sirt": 1.0}
+
+
+class RegionOfInterest(BaseModel):
+    """A circular region in volume pixels, the way experimenters mark rods."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    center: tuple[float, float] = Field(description="[row, col] in volume pixels")
+    radius: Annotated[float, Field(gt=0.0, le=1e5)]
+
+
+class ReferenceMaterial(BaseModel):
+    """A reference rod of a calibration scan: known composition and density, where it lies."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    formula: Annotated[
+        str,
+        Field(
+            min_length=1,
+            max_length=500,
+            description="formula ('(C5O2H8)n') or mass mixture ('0.5*H2O2 + 0.5*H2O')",
+        ),
+    ]
+    density: Annotated[float, Field(gt=0.0, le=30.0, description="g/cm^3")]
+    roi: RegionOfInterest
+
+
+class _Reconstruction(AlgorithmParams):
+    """Joint reconstruction settings shared by both spectral jobs (paper D eq. 5)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+    regularizer: Regularizer = Field("linf_vtv", description="L-inf VTV, TNV, channel TV or SIRT")
+    lam: Annotated[float, Field(gt=0.0, le=1e9)] | None = Field(
+        None, alias="lambda", description="data weight lambda of eq. 5 (default per regularizer)"
+    )
+    iterations: Annotated[int, Field(ge=1, le=10_000)] | None = Field(
+        None, description="default: paper D Table 1 for the method and number of projections"
+    )
+    tol: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        1e-4, description="stop when both relative PDHG residuals fall below this"
+    )
+    erosion: Annotated[int, Field(ge=0, le=50)] = Field(
+        2, description="pixels eroded from each region before averaging its LACs"
+    )
+    row: Annotated[int, Field(ge=0)] | None = Field(
+        None, description="detector row of 3D spectral data (default: the middle one)"
+    )
+
+    def lambda_value(self) -> float:
+        return self.lam if self.lam is not None else DEFAULT_LAMBDA[self.regularizer]
+
+
+class SpectralCalibrateParams(_Reconstruction):
+    """Calibrate SIMCAD's p, c and n on a scan of reference materials; writes calibration.json."""
+
+    references: Annotated[list[ReferenceMaterial], Field(min_length=3, max_length=200)]
+    zeff_exponent: Annotated[float, Field(gt=0.0, le=20.0)] | Literal["self-consistent"] = Field(
+        "self-consistent",
+        description="exponent l of Zeff (eq. 27): 'self-consistent' (l = n - 1) or a number (8 = paper's tables)",
+    )
+
+
+class SpectralParams(_Reconstruction):
+    """Reconstruct, segment and classify a bag slice; writes classification.json with the decision."""
+
+    calibration: Annotated[
+        str,
+        Field(
+            min_length=1,
+            max_length=1000,
+            description="calibration.json path (command line) or calibration id (service)",
+        ),
+    ]
+    classes: Annotated[int, Field(ge=2, le=16)] = Field(
+        2, description="k-means classes of the bin-mean image (air is the lowest)"
+    )
+    min_region_pixels: Annotated[int, Field(ge=1, le=1_000_000)] | None = Field(
+        None, description="smallest region classified (default: the rules' value, 20)"
+    )
+    materials: list[dict[str, Any]] | None = Field(
+        None, description="extra library materials {name, formula, density, category}"
+    )
+    library: Annotated[str, Field(max_length=1000)] | None = Field(
+        None, description="JSON file {materials: [...], rules: {...}} extending the library"
+    )
+    rules: dict[str, Any] | None = Field(None, description="alarm rules overriding the defaults")
+    maps: bool = Field(False, description="also write per-pixel rho_e and Zeff maps")
+
+
+ENTRIES = [
+    AlgorithmEntry(
+        name="spectral",
+        version=VERSION,
+        summary="Spectral CT: joint L-inf VTV reconstruction and SIMCAD material classification",
+        params=SpectralParams,
+        pipeline=PIPELINE,
+        input_kind="spectral",
+    ),
+    AlgorithmEntry(
+        name="spectral-calibrate",
+        version=VERSION,
+        summary="Spectral CT: SIMCAD calibration on reference materials",
+        params=SpectralCalibrateParams,
+        pipeline=PIPELINE,
+        input_kind="spectral",
+    ),
+]

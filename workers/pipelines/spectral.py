@@ -1,0 +1,266 @@
+"""Pipelines of the spectral jobs: ``spectral-calibrate`` (writes calibration.json) and ``spectral`` (classification.json)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from algorithms.geometry import Parallel3D
+from algorithms.io.datasets import Dataset, DatasetError, load_dataset
+from algorithms.io.outputs import write_convergence, write_json, write_segmentation, write_volume
+from algorithms.spectral.library import build_library
+from algorithms.spectral.materials import bin_edges_from_centers, per_cm_factor
+from algorithms.spectral.screening import (
+    classify_scan,
+    measure_references,
+    reconstruct_scan,
+)
+from algorithms.spectral.simcad import Calibration, calibrate, estimate_maps
+from workers.params.spectral import VERSION, SpectralCalibrateParams, SpectralParams
+from workers.pipelines.context import JobContext, atomic_path
+
+_LOAD, _RECON = 0.05, 0.9
+
+
+def _energy_edges(path: Path, centers: np.ndarray) -> np.ndarray:
+    """The file's /exchange/energy_edges_kev if present, else edges halfway between centres."""
+    try:
+        import h5py
+
+        with h5py.File(path, "r") as f:
+            if "exchange/energy_edges_kev" in f:
+                edges = np.asarray(f["exchange/energy_edges_kev"][()], dtype=np.float64).ravel()
+                if edges.size == centers.size + 1:
+                    return edges
+    except OSError:
+        pass
+    return bin_edges_from_centers(centers)
+
+
+def _load_spectral(ctx: JobContext, row: int | None) -> tuple[Dataset, np.ndarray, Any]:
+    """(dataset, sinograms (bins, angles, detector), 2D geometry)."""
+    dataset = load_dataset(ctx.dataset_path, geometry=ctx.geometry)
+    if dataset.kind != "spectral" or dataset.data.ndim < 3:
+        raise DatasetError(
+            f"{ctx.dataset_path.name} holds {dataset.kind} data of shape {dataset.data.shape}; "
+            "spectral jobs need (bins, angles, rows, cols) with /exchange/energy_kev"
+        )
+    if dataset.energies_kev is None:
+        raise DatasetError(f"{ctx.dataset_path.name} lacks /exchange/energy_kev (the bin centres)")
+    geometry = dataset.geometry
+    data = dataset.data
+    if isinstance(geometry, Parallel3D):
+        rows = data.shape[2]
+        r = rows // 2 if row is None else row
+        if not 0 <= r < rows:
+            raise DatasetError(f"row {r} outside the detector's {rows} rows")
+        data = data[:, :, r, :]
+        geometry = geometry.slice_geometry()
+    elif data.ndim != 3:
+        raise DatasetError(f"cannot use spectral data of shape {data.shape} with a {geometry.type}")
+    return dataset, np.ascontiguousarray(data), geometry
+
+
+def _reconstruct(
+    ctx: JobContext,
+    params: SpectralCalibrateParams | SpectralParams,
+    sinograms: np.ndarray,
+    geometry: Any,
+) -> tuple[np.ndarray, list[dict[str, Any]], float]:
+    """Images (bins, ny, nx) in 1/cm, convergence records, and seconds spent."""
+    start = time.perf_counter()
+    images, result = reconstruct_scan(
+        sinograms,
+        geometry,
+        method=params.regularizer,
+        lam=params.lambda_value(),
+        iterations=params.iterations,
+        tol=params.tol,
+        device=params.device,
+        callback=ctx.callback(params.regularizer, _LOAD, _RECON, every=10),
+    )
+    return images * per_cm_factor(geometry.units), result.convergence, time.perf_counter() - start
+
+
+def _write_common(
+    ctx: JobContext,
+    name: str,
+    params: Any,
+    dataset: Dataset,
+    images_per_cm: np.ndarray,
+    records: list[dict[str, Any]],
+    seconds: float,
+    units: str,
+) -> None:
+    """volume.h5 (bins, ny, nx) in attenuation per geometry unit, and convergence.json."""
+    per_unit = images_per_cm / per_cm_factor(units)
+    vs = dataset.geometry_json.get("volume", {}).get("voxel_size", 1.0)
+    voxel = [float(v) for v in vs] if isinstance(vs, list) else [float(vs)] * 2
+    write_volume(
+        ctx.artifact("volume.h5"),
+        per_unit,
+        dataset.geometry_json,
+        name,
+        VERSION,
+        params.model_dump(mode="json", by_alias=True),
+        voxel_size=[1.0, *voxel[-2:]],
+        extra_attrs={"axes": ["bin", "y", "x"], "energy_kev": dataset.energies_kev},
+    )
+    write_convergence(
+        ctx.artifact("convergence.json"),
+        records,
+        iterations=len(records),
+        seconds=seconds,
+        regularizer=params.regularizer,
+        **{"lambda": params.lambda_value()},
+    )
+
+
+def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str, Any]:
+    """Reconstruct the reference scan, measure each rod's mean LACs and fit SIMCAD's model."""
+    start = time.perf_counter()
+    ctx.progress(stage="load", fraction=0.0)
+    dataset, sinograms, geometry = _load_spectral(ctx, params.row)
+    ctx.progress(stage="load", fraction=_LOAD)
+    images, records, recon_s = _reconstruct(ctx, params, sinograms, geometry)
+    refs = [r.model_dump() for r in params.references]
+    measured = measure_references(images, refs, params.erosion)
+    energies = np.asarray(dataset.energies_kev, dtype=np.float64)
+    calibration = calibrate(
+        measured,
+        energies,
+        zeff_exponent=params.zeff_exponent,
+        energy_edges_kev=_energy_edges(ctx.dataset_path, energies),
+    )
+    calibration.meta = {
+        "algorithm": "spectral-calibrate",
+        "algorithm_version": VERSION,
+        "regularizer": params.regularizer,
+        "lambda": params.lambda_value(),
+        "projections": int(sinograms.shape[1]),
+        "dataset": ctx.dataset_path.name,
+    }
+    _write_common(
+        ctx, "spectral-calibrate", params, dataset, images, records, recon_s, geometry.units
+    )
+    doc = calibration.to_json()
+    write_json(ctx.artifact("calibration.json"), doc)
+    ctx.progress(stage="done", fraction=1.0)
+    return {
+        "calibration_id": doc["id"],
+        "n": calibration.n,
+        "zeff_exponent": calibration.zeff_exponent,
+        "materials": len(measured),
+        "rho_e_mean_abs_relative": calibration.residuals["rho_e_mean_abs_relative"],
+        "z_eff_mean_abs_relative": calibration.residuals["z_eff_mean_abs_relative"],
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def load_calibration(ctx: JobContext, reference: str) -> tuple[Calibration, str]:
+    """Resolve the ``calibration`` parameter (path or id) and validate the file."""
+    try:
+        path = ctx.resolve_reference(reference)
+    except (KeyError, FileNotFoundError) as exc:
+        raise ValueError(f"calibration {reference!r} not found: {exc}") from exc
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ValueError(f"calibration {reference!r} not found (no file {path})") from None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ValueError(f"calibration {reference!r} is not readable JSON: {exc}") from exc
+    calibration = Calibration.from_json(doc)
+    return calibration, str(doc.get("id") or calibration.id)
+
+
+def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
+    """Reconstruct, segment, estimate (rho_e, Zeff) per region, match and decide."""
+    start = time.perf_counter()
+    calibration, calibration_id = load_calibration(ctx, params.calibration)
+    library, rules = build_library(params.materials, params.library)
+    if params.rules:
+        rules.update(params.rules)
+    if params.min_region_pixels is not None:
+        rules["min_region_pixels"] = params.min_region_pixels
+    ctx.progress(stage="load", fraction=0.0)
+    dataset, sinograms, geometry = _load_spectral(ctx, params.row)
+    energies = np.asarray(dataset.energies_kev, dtype=np.float64)
+    ctx.progress(stage="load", fraction=_LOAD)
+    images, records, recon_s = _reconstruct(ctx, params, sinograms, geometry)
+    if energies.shape != calibration.energy_kev.shape or not np.allclose(
+        energies, calibration.energy_kev, atol=0.05
+    ):
+        regions: list[dict[str, Any]] = []
+        decision = {
+            "decision": "abort",
+            "reason": f"the data's {energies.size} energy bins differ from the calibration's "
+            f"{calibration.energy_kev.size}",
+        }
+        labels = np.zeros(images.shape[1:], dtype=np.int32)
+    else:
+        regions, decision, labels = classify_scan(
+            images, calibration, library, rules, classes=params.classes, erosion=params.erosion
+        )
+    per_unit = images / per_cm_factor(geometry.units)
+    mean_image = per_unit.mean(axis=0)
+    attenuations = [0.0] + [
+        float(mean_image[labels == k].mean()) if np.any(labels == k) else 0.0
+        for k in range(1, int(labels.max()) + 1)
+    ]
+    _write_common(ctx, "spectral", params, dataset, images, records, recon_s, geometry.units)
+    write_segmentation(
+        ctx.artifact("segmentation.h5"),
+        np.minimum(labels, 255),
+        np.asarray(attenuations, dtype=np.float32),
+        geometry_json=dataset.geometry_json,
+    )
+    if params.maps:
+        import h5py
+
+        rho_map, z_map = estimate_maps(calibration, images)
+        with atomic_path(ctx.artifact("material_maps.h5")) as tmp, h5py.File(tmp, "w") as f:
+            f["rho_e"] = rho_map
+            f["z_eff"] = z_map
+            f.attrs["zeff_exponent"] = calibration.zeff_exponent
+    seconds = time.perf_counter() - start
+    doc = {
+        "algorithm": "spectral",
+        "algorithm_version": VERSION,
+        "params": params.model_dump(mode="json", by_alias=True),
+        "decision": decision["decision"],
+        "reason": decision["reason"],
+        "regions": regions,
+        "calibration": {
+            "id": calibration_id,
+            "n": calibration.n,
+            "zeff_exponent": calibration.zeff_exponent,
+            "zeff_convention": calibration.zeff_convention,
+        },
+        "energy_kev": [float(e) for e in energies],
+        "units": {"lac": "1/cm", "rho_e": "mol e-/cm^3", "centroid": "volume pixels [row, col]"},
+        "processing_time_s": seconds,
+        "reconstruction_time_s": recon_s,
+    }
+    write_json(ctx.artifact("classification.json"), doc)
+    ctx.progress(stage="done", fraction=1.0)
+    return {
+        "decision": decision["decision"],
+        "reason": decision["reason"],
+        "regions": len(regions),
+        "alarms": sum(1 for r in regions if r["alarm"]),
+        "calibration_id": calibration_id,
+        "seconds": seconds,
+    }
+
+
+def run(ctx: JobContext, params: SpectralParams | SpectralCalibrateParams) -> dict[str, Any]:
+    """Entry point of both spectral jobs (dispatch on the parameter model)."""
+    if isinstance(params, SpectralCalibrateParams):
+        return run_calibrate(ctx, params)
+    if isinstance(params, SpectralParams):
+        return run_classify(ctx, params)
+    raise TypeError(f"unexpected parameters {type(params).__name__}")
