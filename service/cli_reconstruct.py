@@ -136,14 +136,19 @@ class _Progress:
         self.enabled = enabled
         self.started = time.monotonic()
         if enabled:
+            import shutil
+
             from tqdm import tqdm
 
+            # a terminal reporting no size (e.g. under `script`) makes tqdm hide the bar entirely
+            size = shutil.get_terminal_size((100, 24))
             self.bar = tqdm(
                 total=1000,
                 unit="",
                 file=sys.stderr,
-                dynamic_ncols=True,
-                bar_format="{desc} {percentage:3.0f}%|{bar}| {postfix} [{elapsed}<{remaining}]",
+                ncols=size.columns or 100,
+                nrows=size.lines or 24,
+                bar_format="{desc} {percentage:3.0f}%|{bar}| {elapsed}",
             )
 
     def __call__(
@@ -157,11 +162,16 @@ class _Progress:
     ) -> None:
         if self.bar is None:
             return
-        self.bar.set_description_str(stage[:40])
-        post = f"it {iteration}/{iterations}" if iteration is not None else ""
+        parts = [stage[:40]]
+        if iteration is not None:
+            parts.append(f"it {iteration}/{iterations}")
         if message:
-            post = f"{post} {message}".strip()
-        self.bar.set_postfix_str(post, refresh=False)
+            parts.append(message[:40])
+        elapsed = time.monotonic() - self.started
+        # time left from the job fraction (tqdm's rate estimate jumps with uneven updates)
+        if 0.01 < fraction < 1.0:
+            parts.append(f"({elapsed * (1.0 - fraction) / fraction:.0f} s left)")
+        self.bar.set_description_str(" ".join(parts), refresh=False)
         self.bar.update(max(0, int(round(1000 * fraction)) - self.bar.n))
 
     def close(self) -> None:
