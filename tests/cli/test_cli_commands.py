@@ -15,25 +15,11 @@ def _run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]
     return code, out, err
 
 
-@pytest.fixture
-def dataset(tmp_path: Path, capsys: pytest.CaptureFixture) -> Path:
-    path = tmp_path / "sl.h5"
-    code, out, _ = _run(
-        [
-            "simulate",
-            "shepp_logan",
-            "-o",
-            str(path),
-            "--size",
-            "24",
-            "--angles",
-            "20",
-            "--noise",
-            "0.01",
-        ],
-        capsys,
-    )
-    assert code == 0 and json.loads(out)["data"] == str(path)
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("sim") / "sl.h5"
+    argv = ["simulate", "shepp_logan", "-o", str(path), "--size", "24", "--angles", "20"]
+    assert cli.main([*argv, "--noise", "0.01"]) == 0
     return path
 
 
