@@ -190,7 +190,12 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
         raise ValueError(f"{name} reconstructs single-channel projections, got {ds.kind} data")
     ctx.progress(stage="load", fraction=_LOAD, message=f"data {list(ds.data.shape)}")
     volume, records, extra = reconstruct(name, params, ds.geometry, ds.data, ctx.callback)
-    residual = _relative_residual(ds.geometry, volume, ds.data, params.device)
+    # FBP builds no projector; one just for the residual would cost more than the FBP itself
+    residual = (
+        None
+        if isinstance(params, FBPParams)
+        else _relative_residual(ds.geometry, volume, ds.data, params.device)
+    )
     seconds = time.perf_counter() - start
     ctx.progress(stage="write", fraction=_WRITE, message="volume.h5")
     params_json = params.model_dump(mode="json", by_alias=True)
