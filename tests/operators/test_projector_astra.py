@@ -146,3 +146,31 @@ def test_astra_sinogram_reconstructs_upright(name: str) -> None:
     assert upright > 0.9
     for wrong in (np.flipud(truth), np.fliplr(truth), np.rot90(truth), np.rot90(truth, -1)):
         assert _corr(recon, wrong) < upright - 0.3
+
+
+def test_astra_3d_calls_are_guarded_without_a_gpu() -> None:
+    astra_bridge = _astra()
+    if astra_bridge.cuda_available():
+        pytest.skip("a CUDA GPU is present: the guard does not apply")
+    from algorithms.geometry import Parallel3D
+
+    grid = VolumeGrid(shape=(4, 8, 8), voxel_size=(1.0, 1.0, 1.0))
+    geometry = Parallel3D(angles=(0.0, 1.0), det_rows=4, det_cols=8, volume=grid)
+    with pytest.raises(RuntimeError, match="CUDA"):
+        astra_bridge.forward_project(geometry, np.zeros(grid.shape, np.float32))
+    with pytest.raises(RuntimeError, match="CUDA"):
+        astra_bridge.back_project(geometry, np.zeros(geometry.data_shape, np.float32))
+
+
+def test_astra_session_matches_one_shot_calls() -> None:
+    astra_bridge = _astra()
+    geometry = GEOMETRIES["parallel-offset"]
+    image = rasterize(ELLIPSES, GRID, supersample=2)
+    with astra_bridge.Session2D(geometry, "linear") as session:
+        sino = session.fp(image)
+        np.testing.assert_allclose(sino, astra_bridge.forward_project(geometry, image, "linear"))
+        np.testing.assert_allclose(
+            session.bp(sino), astra_bridge.back_project(geometry, sino, "linear"), rtol=1e-5
+        )
+    ours = make_projector(geometry).adjoint(torch.from_numpy(sino)).numpy()
+    assert _rel_rms(ours, astra_bridge.back_project(geometry, sino, "linear")) <= 1e-4
