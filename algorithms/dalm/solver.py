@@ -262,6 +262,10 @@ def dalm(
     records: list[dict] = []
     n_angles = det.n_angles
     calm = 0
+    # adaptive step: tau is the largest step; halved whenever the energy went up (the data term's
+    # curvature grows with the object's complexity: crosstalk along rays), regrown by 10% a step
+    step = 1.0
+    previous_energy = np.inf
     for it in range(1, params.max_iterations + 1):
         t1 = time.perf_counter()
         topo = dsc.build_topology(alm)
@@ -275,8 +279,17 @@ def dalm(
         r_sum[movable] = sample_residual_sum(alm.vertices[movable], residual, det)
         mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
         scale = 1.0 / (n_angles * mu_max**2)
+        inner = right >= 0
+        length = float(
+            np.linalg.norm(
+                alm.vertices[edges[inner, 1]] - alm.vertices[edges[inner, 0]], axis=1
+            ).sum()
+        )
+        energy = 0.5 * float(np.sum(residual**2)) * scale + params.lam * length
+        step = max(step * 0.5, 1.0 / 64) if energy > previous_energy else min(1.0, step * 1.1)
+        previous_energy = energy
         verts, disp, magnitude = interface_forces(
-            alm, r_sum, params.tau, params.lam, 1.0 / n_angles, (edges, left, right)
+            alm, r_sum, params.tau * step, params.lam, 1.0 / n_angles, (edges, left, right)
         )
         keep = ~topo.boundary[verts]
         verts, disp = verts[keep], disp[keep]
@@ -290,6 +303,8 @@ def dalm(
             "attenuations": (alm.attenuations * mu_scale).tolist(),
             "mean_displacement": float(np.linalg.norm(disp, axis=1).mean()) if len(disp) else 0.0,
             "force": magnitude,
+            "energy": energy,
+            "step": params.tau * step,
             "vertices": len(alm.vertices),
             "triangles": len(alm.triangles),
             "interface_vertices": int(topo.interface.sum()),
@@ -316,7 +331,8 @@ def dalm(
                 stage="deform",
             ),
         )
-        calm = calm + 1 if record["mean_displacement"] < params.tol and relabelled == 0 else 0
+        # the proposed (not the step-damped) displacement decides convergence
+        calm = calm + 1 if params.tau * magnitude < params.tol and relabelled == 0 else 0
         if stop or calm >= params.patience:
             break
     # final attenuations for the final mesh
