@@ -1,0 +1,340 @@
+"""SIREN reconstruction (paper C) beside SIRT and TV in the same run: Table 1, Tables 2-3, CPU time-to-quality.
+
+Run from the repository root: ``python -m benchmarks.bench_siren [--quick] [--parts ...]``. Prints
+tables and writes ``benchmarks/results/siren.json`` (rewritten after every finished case, so a
+long run that is stopped keeps what it measured).
+
+- Data (paper C §3.1): parallel beam, 30 angles over [0, π), one detector pixel per column
+  (512 on 512², ``--size``), exact analytic line integrals of the phantoms' shapes
+  (``ray_bundle`` + ``LabelledPhantom.line_integrals``, never a projector), relative Gaussian
+  noise 0.02 (p + 0.02 e ||p|| / ||e||, seeded). Truth: the phantom rasterised with 4x4
+  supersampling. Phantoms (Fig. 2 in spirit): ``two_materials`` (simple), ``fine_features``
+  (thin bars and specks, like Phantom 2), ``foam``.
+- Table 1: SIRT x100 (non-negative), TV (PDHG, 200 iterations; λ swept over 0.5, 1, 2 times
+  the recon benchmark's noise rule and the best PSNR kept: an oracle-tuned baseline), SIREN with
+  the ``fast`` preset at λ = 0 and λ = 5e-4 (the paper's value for Phantoms 1-2). PSNR/SSIM of the
+  SIREN are recorded every 250 iterations with the wall time, giving the time and iterations to
+  reach the target (PSNR >= TV + 1 dB and SSIM >= 0.93).
+- Tables 2-3 (noise-free data, fine-structure phantom): width 32-512 at N = 256 and N = 64-1024 at
+  width 128, B = 512 mid-point samples (the paper's forward model); time per iteration is the
+  median of 5 timed iterations after 2 warm-up ones, eager and compiled; quality after a short fit
+  (``--ablation-iterations``, lr 1e-3 cosine) since 4500 iterations per row do not fit this CPU.
+- Times are medians on ``--threads`` torch threads (default 1: on this shared 2-core machine two
+  threads oversubscribe); ratios are to SIRT measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import statistics
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from algorithms.geometry import Parallel2D, VolumeGrid
+from algorithms.inr import PRESETS, FitSettings, SirenConfig, count_parameters, fit_siren
+from algorithms.inr.fit import ray_regulariser
+from algorithms.inr.network import Siren
+from algorithms.inr.rays import make_ray_set, sample_points
+from algorithms.metrics import psnr, ssim
+from algorithms.operators.projector import make_projector
+from algorithms.phantoms.labelled import LabelledPhantom
+from algorithms.phantoms.materials import material_phantoms
+from algorithms.rays import ray_bundle
+from algorithms.recon import sirt, tv
+
+RESULTS = Path(__file__).resolve().parent / "results" / "siren.json"
+PHANTOMS = {"simple": "two_materials", "fine": "fine_features", "foam": "foam"}
+PAPER_TABLE1 = {  # paper C Table 1, Phantom 2: (PSNR, SSIM)
+    "sirt": (16.52, 0.468),
+    "tv": (19.70, 0.764),
+    "siren lam=0": (20.88, 0.820),
+    "siren lam>0": (22.04, 0.933),
+}
+PAPER_TABLE2 = {32: (19.1, 0.827), 64: (21.2, 0.907), 128: (23.4, 0.953), 256: (23.6, 0.957)}
+PAPER_TABLE2[512] = (21.5, 0.930)
+PAPER_TABLE3 = {64: 0.031, 128: 0.065, 256: 0.110, 512: 0.293, 1024: 1.115}  # s/iter, GPU
+TV_GAIN = 1.6  # benchmarks/bench_recon.py noise rule, tuned there on Shepp-Logan
+LAMBDA = 5e-4
+
+
+def geometry_for(n: int, angles: int = 30) -> Parallel2D:
+    grid = VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0))
+    thetas = tuple(np.linspace(0.0, np.pi, angles, endpoint=False))
+    return Parallel2D(angles=thetas, volume=grid, det_count=n)
+
+
+def simulate(phantom: LabelledPhantom, geometry: Parallel2D, eta: float, seed: int = 0):
+    fitted = phantom.fitted_to(geometry.volume)
+    clean = fitted.line_integrals(*ray_bundle(geometry))
+    noisy = clean.copy()
+    if eta > 0:
+        e = np.random.default_rng(seed).standard_normal(clean.shape)
+        noisy = clean + eta * e * np.linalg.norm(clean) / np.linalg.norm(e)
+    return noisy.astype(np.float32), fitted.rasterize(geometry.volume, supersample=4)
+
+
+def quality(image: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    return {"psnr": round(psnr(image, truth), 3), "ssim": round(ssim(image, truth), 4)}
+
+
+def run_baselines(geometry: Parallel2D, data: np.ndarray, truth: np.ndarray) -> list[dict]:
+    op = make_projector(geometry)
+    y = torch.as_tensor(data)
+    rows = []
+    start = time.perf_counter()
+    image = sirt(op, y, 100).image.numpy()
+    rows.append(
+        {"method": "sirt x100", "seconds": time.perf_counter() - start} | quality(image, truth)
+    )
+    rms = float(np.sqrt(np.mean(data.astype(np.float64) ** 2)))
+    rule = TV_GAIN * math.sqrt(geometry.num_angles) * 0.02 * rms
+    best: dict[str, Any] | None = None
+    for factor in (0.5, 1.0, 2.0):
+        start = time.perf_counter()
+        image = tv(op, y, rule * factor, iterations=200).image.numpy()
+        row = {"method": f"tv lam={rule * factor:.3g}", "seconds": time.perf_counter() - start}
+        row |= quality(image, truth)
+        print(f"    {row}", flush=True)
+        if best is None or row["psnr"] > best["psnr"]:
+            best = row
+    assert best is not None
+    rows.append(best | {"method": "tv (best of 3 lambda) " + best["method"].split()[-1]})
+    return rows
+
+
+def run_siren(
+    geometry: Parallel2D,
+    data: np.ndarray,
+    truth: np.ndarray,
+    settings: FitSettings,
+    label: str,
+    every: int = 250,
+) -> dict[str, Any]:
+    checkpoints: list[dict[str, float]] = []
+
+    def on_report(state) -> bool:
+        if state.iteration % every == 0 or state.iteration == state.iterations:
+            image = state.estimate()
+            point = {"iteration": state.iteration, "seconds": round(state.metrics["seconds"], 1)}
+            checkpoints.append(point | quality(image, truth))
+            print(f"    {label} {checkpoints[-1]}", flush=True)
+        return False
+
+    result = fit_siren(geometry, data, settings=settings, callback=on_report)
+    image = result.function.sample()
+    return {
+        "method": label,
+        "seconds": result.seconds,
+        "seconds_per_iteration": result.seconds_per_iteration,
+        "iterations": result.iterations,
+        "settings": settings.to_dict(),
+        "checkpoints": checkpoints,
+    } | quality(image, truth)
+
+
+def time_to_target(row: dict[str, Any], tv_psnr: float) -> dict[str, Any] | None:
+    for point in row.get("checkpoints", []):
+        if point["psnr"] >= tv_psnr + 1.0 and point["ssim"] >= 0.93:
+            return point
+    return None
+
+
+def time_per_iteration(
+    width: int, samples: int, batch: int = 512, compiled: bool = False, timed: int = 5
+) -> float:
+    """Median seconds of one Adam step on B rays x N mid-point samples with the regulariser."""
+    geometry = geometry_for(512)
+    rays = make_ray_set(geometry)
+    torch.manual_seed(0)
+    model = Siren(SirenConfig(width=width))
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-4)
+    target = torch.rand(batch)
+
+    def loss_fn(index: torch.Tensor) -> torch.Tensor:
+        sub = rays.subset(index)
+        points, delta = sample_points(sub, samples)
+        values = model(points)
+        data_term = torch.mean((values.sum(1) * delta - target) ** 2)
+        return data_term + LAMBDA * ray_regulariser(values, delta, 1e-6).mean()
+
+    step = torch.compile(loss_fn, dynamic=False) if compiled else loss_fn
+    generator = torch.Generator().manual_seed(0)
+    times = []
+    for k in range(2 + timed):
+        index = torch.randint(0, rays.count, (batch,), generator=generator)
+        start = time.perf_counter()
+        loss = step(index)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        if k >= 2:
+            times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def save(results: dict[str, Any]) -> None:
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".json.part")
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(RESULTS)
+
+
+def print_table(title: str, header: list[str], rows: list[list[Any]]) -> None:
+    print(f"\n{title}")
+    widths = [max(len(str(x)) for x in col) for col in zip(header, *rows, strict=True)]
+    for line in [header, *rows]:
+        print("  ".join(str(x).ljust(w) for x, w in zip(line, widths, strict=True)))
+
+
+def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    geometry = geometry_for(args.size)
+    fast = replace(PRESETS["fast"], iterations=args.iterations or PRESETS["fast"].iterations)
+    fast = replace(fast, compile=not args.eager)
+    table = results.setdefault("table1", {})
+    for key in args.phantoms:
+        print(f"\n[table 1] {key} ({PHANTOMS[key]}) {args.size}^2", flush=True)
+        data, truth = simulate(material_phantoms()[PHANTOMS[key]], geometry, 0.02)
+        rows = run_baselines(geometry, data, truth)
+        table[key] = {"rows": rows}
+        save(results)
+        for lam in (LAMBDA, 0.0):
+            row = run_siren(
+                geometry, data, truth, replace(fast, lam=lam), f"siren fast lam={lam:g}"
+            )
+            rows.append(row)
+            save(results)
+        tv_psnr = rows[1]["psnr"]
+        sirt_seconds = rows[0]["seconds"]
+        for row in rows:
+            row["time_ratio_to_sirt"] = round(row["seconds"] / sirt_seconds, 2)
+        table[key]["target"] = {
+            "tv_psnr_plus_1db": tv_psnr + 1.0,
+            "reached_at": time_to_target(rows[2], tv_psnr),
+            "siren_lam_ahead_of_lam0": rows[2]["psnr"] > rows[3]["psnr"],
+        }
+        save(results)
+        print_table(
+            f"Table 1, {key}: {args.size}^2, 30 angles, noise 0.02",
+            ["method", "PSNR", "SSIM", "seconds", "x SIRT", "s/iter"],
+            [
+                [
+                    r["method"],
+                    r["psnr"],
+                    r["ssim"],
+                    round(r["seconds"], 1),
+                    r["time_ratio_to_sirt"],
+                    round(r.get("seconds_per_iteration", float("nan")), 4),
+                ]
+                for r in rows
+            ],
+        )
+
+
+def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    abl = results.setdefault("ablation", {"width": [], "samples": []})
+    geometry = geometry_for(args.ablation_size)
+    data, truth = simulate(material_phantoms()["fine_features"], geometry, 0.0)
+    short = FitSettings(
+        iterations=args.ablation_iterations,
+        lam=1e-4,  # the paper's ablation value (§3.2)
+        batch_size=512,
+        learning_rate=1e-3,
+        lr_schedule="cosine",
+    )
+    widths = [32, 64, 128, 256, 512]
+    samples = [64, 128, 256, 512, 1024]
+    for kind, values in (("width", widths), ("samples", samples)):
+        for value in values:
+            width, n = (value, 256) if kind == "width" else (128, value)
+            print(f"\n[ablation] width {width} N {n}", flush=True)
+            row: dict[str, Any] = {"width": width, "samples": n}
+            row["params"] = count_parameters(Siren(SirenConfig(width=width)))
+            row["s_per_iter_eager"] = time_per_iteration(width, n)
+            if args.ablation_compiled:
+                row["s_per_iter_compiled"] = time_per_iteration(width, n, compiled=True)
+            if args.ablation_iterations > 0 and (kind == "width" or n != 256):
+                n_fit = min(n, args.ablation_size * 2)
+                settings = replace(short, samples=n_fit)
+                fitted = fit_siren(
+                    geometry, data, network=SirenConfig(width=width), settings=settings
+                )
+                row |= quality(fitted.function.sample(), truth)
+                row["fit_samples"] = n_fit
+                row["fit_seconds"] = fitted.seconds
+            print(f"    {row}", flush=True)
+            abl[kind].append(row)
+            save(results)
+    w_rows = [
+        [r["width"], r["params"], r.get("psnr", "-"), r.get("ssim", "-"), PAPER_TABLE2[r["width"]]]
+        for r in abl["width"]
+    ]
+    print_table("Table 2 (width, N = 256)", ["width", "params", "PSNR", "SSIM", "paper"], w_rows)
+    n_rows = [
+        [
+            r["samples"],
+            round(r["s_per_iter_eager"], 3),
+            round(r.get("s_per_iter_compiled", float("nan")), 3),
+            PAPER_TABLE3[r["samples"]],
+            r.get("psnr", "-"),
+            r.get("ssim", "-"),
+        ]
+        for r in abl["samples"]
+    ]
+    print_table(
+        "Table 3 (N, width 128, B = 512)",
+        ["N", "s/iter CPU", "compiled", "paper GPU", "PSNR", "SSIM"],
+        n_rows,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="128^2, fine phantom, short fits")
+    parser.add_argument("--parts", nargs="+", default=["table1", "ablation"])
+    parser.add_argument("--phantoms", nargs="+", default=None, choices=sorted(PHANTOMS))
+    parser.add_argument("--size", type=int, default=None)
+    parser.add_argument("--iterations", type=int, default=None, help="override the fast preset")
+    parser.add_argument("--eager", action="store_true", help="no torch.compile in Table 1")
+    parser.add_argument("--ablation-size", type=int, default=None)
+    parser.add_argument("--ablation-iterations", type=int, default=None)
+    parser.add_argument("--ablation-compiled", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    args.size = args.size or (128 if args.quick else 512)
+    args.phantoms = args.phantoms or (["fine"] if args.quick else ["fine", "simple", "foam"])
+    args.ablation_size = args.ablation_size or (64 if args.quick else 128)
+    if args.ablation_iterations is None:
+        args.ablation_iterations = 0 if args.quick else 600
+    if args.quick and args.iterations is None:
+        args.iterations = 750
+    torch.set_num_threads(args.threads)
+    results: dict[str, Any] = {}
+    if RESULTS.exists():
+        results = json.loads(RESULTS.read_text())
+    results["machine"] = {
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "torch": torch.__version__,
+        "threads": args.threads,
+    }
+    results["paper"] = {"table1_phantom2": PAPER_TABLE1, "table2": PAPER_TABLE2}
+    results["paper"]["table3_gpu_s_per_iter"] = PAPER_TABLE3
+    results["args"] = vars(args)
+    if "table1" in args.parts:
+        part_table1(args, results)
+    if "ablation" in args.parts:
+        part_ablation(args, results)
+    save(results)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
