@@ -51,5 +51,7 @@ class Projector2D(SparseProjector):
         sub = self.geometry.with_angles(tuple(self.geometry.angles_array()[idx]))
         det = self.range_shape[-1]
         rows = (idx[:, None] * det + np.arange(det)[None, :]).ravel()
-        matrices = cached_matrices(sub, lambda: self.matrix[rows])
-        return type(self)(sub, self.device, matrices=matrices)
+        # not through the LRU cache: a SART sweep makes one subset per angle, which would evict
+        # the full matrices every projector of this geometry shares
+        block = self.matrix[rows]
+        return type(self)(sub, self.device, matrices=(block, block.T.tocsr()))

@@ -150,7 +150,12 @@ class L21Norm(ConvexFunction):
         self.weight, self.axis = float(weight), int(axis)
 
     def _magnitude(self, p: torch.Tensor) -> torch.Tensor:
-        return torch.linalg.vector_norm(p, dim=self.axis, keepdim=True)
+        # a sum of squared components: torch's vector_norm over a leading axis is ~30x slower
+        components = p.unbind(self.axis)
+        sq = components[0] * components[0]
+        for c in components[1:]:
+            sq = sq + c * c
+        return torch.sqrt(sq).unsqueeze(self.axis)
 
     def value(self, x: torch.Tensor) -> float:
         return self.weight * float(torch.sum(self._magnitude(x)))

@@ -13,7 +13,8 @@ of Goldstein et al. (2015), which vanish exactly at a saddle point:
     P = (x - x+) / tau                         in  dg(x+) + K^T y+
     D = (y - y+) / sigma + K (xbar - x)        in  df*(y+) - K x
 
-each divided by the size of its terms, so ``tol`` is relative. K x is carried along by linearity
+each divided by the size of its terms, so ``tol`` is relative. With ``adaptive=True`` the ratio
+tau / sigma is rebalanced from these residuals (Goldstein, Li & Yuan 2015) at fixed tau * sigma. K x is carried along by linearity
 (K xbar = (1 + theta) K x+ - theta K x), so an iteration costs one forward and one adjoint of K; the
 objective f(K x) + g(x) is therefore reported at the primal iterate entering the iteration.
 """
@@ -106,6 +107,7 @@ def pdhg(
     sigma: float | Sequence[float] | None = None,
     theta: float = 1.0,
     tol: float = 1e-5,
+    adaptive: bool = False,
     callback: Callback | None = None,
     stage: str = "pdhg",
 ) -> ReconResult:
@@ -116,7 +118,9 @@ def pdhg(
     attenuation). ``tau``/``sigma`` default to 1/||K||; ``sigma`` may be one value per block (then
     convergence needs tau ||diag(sqrt(sigma_i)) K||^2 <= 1, the caller's responsibility). Stops after
     ``iterations``, when both relative residuals fall under ``tol`` (tol <= 0 disables this), or when
-    the callback returns True. Convergence records: objective, residual (the larger of the two
+    the callback returns True. ``adaptive``: rebalance tau/sigma from the residuals (Goldstein, Li
+    & Yuan 2015: when P > 1.5 D, tau /= 1 - a and sigma *= 1 - a, and vice versa, a = 0.5 * 0.95^k),
+    which removes most of the sensitivity to the primal/dual scaling. Convergence records: objective, residual (the larger of the two
     relative residuals), primal_residual, dual_residual.
     """
     if iterations < 1:
@@ -151,6 +155,7 @@ def pdhg(
     kx_bar = kx
     reporter = IterationReporter(callback, iterations, stage=stage)
     stopped = False
+    alpha = 0.5  # adaptive step: the shrinking adaptation strength
 
     for it in range(1, iterations + 1):
         if it > 1:
@@ -184,6 +189,16 @@ def pdhg(
         d_scale = math.sqrt(d_scale_y) + math.sqrt(_sq(kx))
         primal_residual = p_res / max(p_scale, 1e-30)
         dual_residual = math.sqrt(d_sq) / max(d_scale, 1e-30)
+
+        if adaptive:  # Goldstein et al. 2015: balance the residuals, keeping tau * sigma fixed
+            d_res = math.sqrt(d_sq)
+            if p_res > 1.5 * d_res:
+                tau, sigmas = tau / (1.0 - alpha), tuple(v * (1.0 - alpha) for v in sigmas)
+                alpha *= 0.95
+            elif d_res > 1.5 * p_res:
+                tau, sigmas = tau * (1.0 - alpha), tuple(v / (1.0 - alpha) for v in sigmas)
+                alpha *= 0.95
+            sigma_arg = sigmas if n_blocks > 1 else sigmas[0]
 
         x_bar = x_new + theta * (x_new - x)
         x, y = x_new, y_new

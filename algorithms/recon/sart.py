@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -34,6 +35,54 @@ class _AngleRows(LinearOperator):
         full = torch.zeros(self.op.range_shape, dtype=y.dtype, device=y.device)
         full.index_copy_(0, self.indices, y)
         return self.op.adjoint(full)
+
+
+Prepared = dict[int, tuple[LinearOperator, torch.Tensor, torch.Tensor]]
+_PREPARED_CACHE: OrderedDict[Any, Prepared] = OrderedDict()
+_PREPARED_CACHE_SIZE = 2  # subset operators together hold one more copy of the system matrix
+
+
+def _prepared_subsets(
+    op: LinearOperator,
+    groups: list[np.ndarray],
+    subset_operator: Callable[[np.ndarray], LinearOperator] | None,
+) -> Prepared:
+    """Per subset (keyed by its first angle index): A_s, R_s = 1/(A_s 1), C_s = 1/(A_s^T 1).
+
+    Cached per (geometry, device, partition) when the operator carries a ``geometry`` (the
+    projectors do) and no custom ``subset_operator`` is given, so repeated sweeps skip the set-up.
+    """
+    geometry = getattr(op, "geometry", None)
+    key = None
+    if subset_operator is None and geometry is not None:
+        partition = tuple(sorted(tuple(int(i) for i in g) for g in groups))
+        key = (type(op).__name__, geometry, str(op.device), partition)
+        if key in _PREPARED_CACHE:
+            _PREPARED_CACHE.move_to_end(key)
+            return _PREPARED_CACHE[key]
+    factory = subset_operator or getattr(op, "angle_subset", None)
+    ones_x = torch.ones(op.domain_shape, dtype=torch.float32, device=op.device)
+    r_inv_all = safe_inverse(op.forward(ones_x))  # a subset's row sums are rows of the full ones
+    prepared: Prepared = {}
+    for idx in groups:
+        sub = factory(idx) if factory is not None else _AngleRows(op, idx)
+        index = torch.as_tensor(idx, dtype=torch.long, device=op.device)
+        ones_y = torch.ones(sub.range_shape, dtype=torch.float32, device=op.device)
+        prepared[int(idx[0])] = (
+            sub,
+            r_inv_all.index_select(0, index),
+            safe_inverse(sub.adjoint(ones_y)),
+        )
+    if key is not None:
+        _PREPARED_CACHE[key] = prepared
+        while len(_PREPARED_CACHE) > _PREPARED_CACHE_SIZE:
+            _PREPARED_CACHE.popitem(last=False)
+    return prepared
+
+
+def clear_subset_cache() -> None:
+    """Drop the cached SART subset operators (frees their matrices)."""
+    _PREPARED_CACHE.clear()
 
 
 def subset_order(
@@ -106,23 +155,12 @@ def sart(
     if angles is None and hasattr(op, "geometry"):
         angles = tuple(op.geometry.angles)
     groups = subset_order(num_angles, subsets or num_angles, order, seed, angles)
-    factory = subset_operator or getattr(op, "angle_subset", None)
     data = y.to(device=op.device, dtype=torch.float32)
-    # per subset (keyed by its first angle index): operator, R_s, C_s and its data
-    by_first: dict[int, tuple[LinearOperator, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
-    ones_x = torch.ones(op.domain_shape, dtype=torch.float32, device=op.device)
-    r_inv_all = safe_inverse(op.forward(ones_x))  # a subset's row sums are rows of the full ones
-    for idx in groups:
-        sub = factory(idx) if factory is not None else _AngleRows(op, idx)
-        index = torch.as_tensor(idx, dtype=torch.long, device=op.device)
-        ones_y = torch.ones(sub.range_shape, dtype=torch.float32, device=op.device)
-        c_inv = safe_inverse(sub.adjoint(ones_y))
-        by_first[int(idx[0])] = (
-            sub,
-            r_inv_all.index_select(0, index),
-            c_inv,
-            data.index_select(0, index),
-        )
+    by_first = _prepared_subsets(op, groups, subset_operator)
+    data_by_first = {
+        first: data.index_select(0, torch.as_tensor(idx, dtype=torch.long, device=op.device))
+        for first, idx in ((int(g[0]), g) for g in groups)
+    }
     x = (
         torch.zeros(op.domain_shape, dtype=torch.float32, device=op.device)
         if x0 is None
@@ -137,7 +175,8 @@ def sart(
             )
         res_sq = 0.0
         for idx in groups:
-            sub, r_inv, c_inv, y_s = by_first[int(idx[0])]
+            sub, r_inv, c_inv = by_first[int(idx[0])]
+            y_s = data_by_first[int(idx[0])]
             residual = y_s - sub.forward(x)
             res_sq += float(torch.sum(residual * residual))
             x = x + relaxation * c_inv * sub.adjoint(r_inv * residual)

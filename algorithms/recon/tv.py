@@ -10,6 +10,8 @@ than the unscaled stack when ||A|| >> ||D|| (tomography: ||A|| ~ sqrt(angles * p
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from algorithms.operators.base import LinearOperator
@@ -45,6 +47,25 @@ class _Scaled(LinearOperator):
         return self.scale * self.op.adjoint(y)
 
 
+STEP_RATIO_GAIN = 8.0  # tuned on Shepp-Logan and foam, 12-180 angles (docs/algorithms.md)
+
+
+def _scale_ratio(op: LinearOperator, data: torch.Tensor, k_norm: float) -> float:
+    """||K|| ||x1|| / ||y||, x1 one steepest-descent step from 0: the dual/primal size ratio.
+
+    PDHG converges fastest when sigma / tau matches ||y*|| / ||x*|| (Chambolle & Pock 2011); this
+    estimate is invariant to the units of the data and of the image, so one gain fits all.
+    """
+    aty = op.adjoint(data)
+    a_aty = op.forward(aty)
+    denom = float(torch.sum(a_aty * a_aty))
+    y_norm = float(torch.linalg.vector_norm(data))
+    if denom == 0.0 or y_norm == 0.0:
+        return 1.0
+    x1_norm = float(torch.linalg.vector_norm(aty)) * float(torch.sum(aty * aty)) / denom
+    return max(k_norm * x1_norm / y_norm, 1e-6)
+
+
 def tv(
     op: LinearOperator,
     y: torch.Tensor,
@@ -54,6 +75,8 @@ def tv(
     nonneg: bool = True,
     x0: torch.Tensor | None = None,
     tol: float = 1e-5,
+    step_ratio: float | None = None,
+    adaptive: bool = False,
     callback: Callback | None = None,
 ) -> ReconResult:
     """TV-regularised least squares (isotropic TV, optional x >= 0) by Chambolle-Pock PDHG.
@@ -61,7 +84,10 @@ def tv(
     ``op``: the projector A (domain (ny, nx) or (nz, ny, nx)); ``y``: data of A's range shape;
     ``lam``: TV weight in the units of the unnormalised objective above (scales with the data's
     magnitude times the number of rays per pixel; see docs/algorithms.md for tuned values).
-    Step sizes sigma = tau = 1 / ||K|| from power-method norms; stops on the PDHG residuals.
+    Step sizes: tau = 1 / (||K|| rho), sigma = rho / ||K|| with ||K|| <= sqrt(2) ||A|| (power
+    method) and rho = ``step_ratio`` (default: STEP_RATIO_GAIN times a unit-free estimate of the
+    dual/primal size ratio); ``adaptive`` rebalances rho from the residuals instead. Stops on the
+    relative PDHG residuals (``tol``) or after ``iterations``.
     """
     if lam < 0:
         raise ValueError(f"lam must be >= 0, got {lam}")
@@ -74,4 +100,22 @@ def tv(
     K = BlockOperator([op, _Scaled(grad, c)])  # noqa: N806
     f = BlockFunction([L2Data(data), L21Norm(weight=lam / c)])
     g: ConvexFunction = NonNegative() if nonneg else ZeroFunction()
-    return pdhg(K, f, g, x0=x0, iterations=iterations, tol=tol, callback=callback, stage="tv")
+    # ||K||^2 <= ||A||^2 + ||c D||^2 = 2 ||A||^2: a safe bound that spares a power method on K
+    k_norm = math.sqrt(2.0) * a_norm
+    if step_ratio is None:
+        step_ratio = STEP_RATIO_GAIN * _scale_ratio(op, data, k_norm)
+    tau = 1.0 / (k_norm * step_ratio)
+    sigma = step_ratio / k_norm
+    return pdhg(
+        K,
+        f,
+        g,
+        x0=x0,
+        iterations=iterations,
+        tau=tau,
+        sigma=sigma,
+        tol=tol,
+        adaptive=adaptive,
+        callback=callback,
+        stage="tv",
+    )
