@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from algorithms.geometry import Geometry, Parallel2D, Parallel3D
+from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
+from algorithms.rays import ray_bundle
 
 
 def _reference(frames: np.ndarray | None, frame_shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -104,14 +105,7 @@ def preprocess(
 # --- centre of rotation -------------------------------------------------------------------------
 
 
-def _parallel_sinogram(sinogram: np.ndarray, geometry: Geometry) -> np.ndarray:
-    """A 2D (angles, cols) parallel-beam sinogram: 3D projections summed over rows (the parallel
-    projection of the z-integrated object, which shares the rotation axis)."""
-    if not isinstance(geometry, Parallel2D | Parallel3D):
-        raise ValueError(
-            f"centre estimation is implemented for parallel beam, not {geometry.type}; "
-            "give center_offset explicitly"
-        )
+def _checked(sinogram: np.ndarray, geometry: Geometry) -> np.ndarray:
     arr = np.asarray(sinogram, dtype=np.float64)
     if arr.shape != tuple(geometry.data_shape):
         raise ValueError(
@@ -119,7 +113,33 @@ def _parallel_sinogram(sinogram: np.ndarray, geometry: Geometry) -> np.ndarray:
         )
     if not np.all(np.isfinite(arr)):
         raise ValueError("the sinogram holds NaN or Inf")
+    return arr
+
+
+def _parallel_sinogram(arr: np.ndarray) -> np.ndarray:
+    """A 2D (angles, cols) parallel-beam sinogram: 3D projections summed over rows (the parallel
+    projection of the z-integrated object, which shares the rotation axis)."""
     return arr.sum(axis=1) if arr.ndim == 3 else arr
+
+
+def _central_fan(arr: np.ndarray, geometry: Fan2D | Cone3D) -> tuple[np.ndarray, Fan2D]:
+    """The fan-beam sinogram of the mid-plane: a cone's central detector row(s) (mean of the two
+    middle rows for an even count, a small-cone-angle approximation)."""
+    if isinstance(geometry, Fan2D):
+        return arr, geometry
+    rows = arr.shape[1]
+    mid = arr[:, rows // 2] if rows % 2 else 0.5 * (arr[:, rows // 2 - 1] + arr[:, rows // 2])
+    fan = Fan2D(
+        angles=geometry.angles,
+        det_count=geometry.det_cols,
+        det_spacing=geometry.det_spacing[1],
+        source_origin=geometry.source_origin,
+        origin_detector=geometry.origin_detector,
+        volume=VolumeGrid(
+            shape=geometry.volume.shape[1:], voxel_size=geometry.volume.voxel_size[1:]
+        ),
+    )
+    return mid, fan
 
 
 def _half_turn(angles: np.ndarray) -> np.ndarray:
@@ -175,32 +195,93 @@ def estimate_center_offset(
 ) -> float:
     """Offset of the rotation axis from the detector centre (detector pixels, contract sign).
 
-    Vo et al.'s Fourier method (Opt. Express 22, 2014): the half-turn sinogram S and its mirror
-    about a candidate axis, stacked, form a 360-degree sinogram that is consistent only at the
-    right axis; an inconsistent one spreads energy into the Fourier double wedge a compact
-    object leaves empty. The metric (mean |FFT| in that wedge) is minimised over offsets in
-    ``[-search_range, search_range]`` (default a quarter of the detector) in half-pixel steps,
-    then refined by golden-section search with band-limited sub-pixel shifts.
+    Parallel beam (``parallel2d``; ``parallel3d`` projections summed over rows): Vo et al.'s
+    Fourier method (Opt. Express 22, 2014). The half-turn sinogram S and its mirror about a
+    candidate axis, stacked, form a 360-degree sinogram that is consistent only at the right axis;
+    an inconsistent one spreads energy into the Fourier double wedge a compact object leaves
+    empty. Angles must cover a half turn evenly (a full turn is fine: its first half is used);
+    ``ratio`` is the object radius over half the detector width.
 
-    ``sinogram`` is line integrals shaped like ``geometry.data_shape`` (parallel2d or parallel3d;
-    3D projections are summed over rows); angles must cover a half turn evenly (a full turn is
-    fine: its first half is used). ``ratio``: object radius over half the detector width.
+    Fan beam (``fan2d``; ``cone3d`` through its central detector row): conjugate rays. Every ray
+    of a full-turn scan is measured twice, from two source positions; at the right offset the
+    sinogram interpolated at each ray's conjugate (view, column) matches the ray's own value, so
+    the mean squared mismatch is minimised. Needs angles over (nearly) a full turn.
+
+    The metric is scanned in half-pixel steps over ``[-search_range, search_range]`` (default a
+    quarter of the detector) and refined by golden-section search. ``sinogram`` holds line
+    integrals shaped like ``geometry.data_shape``; ``geometry.center_offset`` is ignored.
     """
-    sino2d = _parallel_sinogram(sinogram, geometry)
-    half = sino2d[_half_turn(geometry.angles_array())]
-    # the angles of a half turn may run either way round; the mirror relation does not care
+    arr = _checked(sinogram, geometry)
+    if isinstance(geometry, Parallel2D | Parallel3D):
+        metric = _vo_objective(_parallel_sinogram(arr), geometry.angles_array(), ratio)
+        n_cols = arr.shape[-1]
+    else:
+        fan_sino, fan = _central_fan(arr, geometry)
+        metric = _conjugate_objective(fan_sino, fan)
+        n_cols = fan.det_count
+    limit = float(search_range if search_range is not None else n_cols / 4)
+    candidates = np.arange(-limit, limit + 0.25, 0.5)
+    values = np.array([metric(c) for c in candidates])
+    best = int(np.argmin(values))
+    lo = candidates[max(best - 1, 0)]
+    hi = candidates[min(best + 1, len(candidates) - 1)]
+    return _golden_section(metric, lo, hi, tol=0.01)
+
+
+def _vo_objective(sino2d: np.ndarray, angles: np.ndarray, ratio: float):  # noqa: ANN202
+    half = sino2d[_half_turn(angles)]
     half = half - np.median(half[:, [0, -1]])  # remove a constant background offset
     n_rows, n_cols = half.shape
     flipped = half[:, ::-1]
     drop = max(1, min(20, int(np.ceil(0.05 * 2 * n_rows))))
     mask = _wedge_mask(2 * n_rows, n_cols, ratio, drop)
-    limit = float(search_range if search_range is not None else n_cols / 4)
-    candidates = np.arange(-limit, limit + 0.25, 0.5)
-    metrics = np.array([_vo_metric(half, flipped, c, mask) for c in candidates])
-    best = int(np.argmin(metrics))
-    lo = candidates[max(best - 1, 0)]
-    hi = candidates[min(best + 1, len(candidates) - 1)]
-    return _golden_section(lambda c: _vo_metric(half, flipped, c, mask), lo, hi, tol=0.01)
+    return lambda offset: _vo_metric(half, flipped, offset, mask)
+
+
+def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
+    angles = fan.angles_array()
+    order = np.argsort(angles)
+    sorted_angles = angles[order]
+    sorted_sino = sino[order]
+    span = sorted_angles[-1] - sorted_angles[0]
+    step = float(np.median(np.diff(sorted_angles))) if len(angles) > 1 else 0.0
+    if len(angles) < 16 or span + 1.5 * step < 2 * np.pi - 1e-6:
+        raise ValueError("fan-beam centre estimation needs at least 16 angles over a full turn")
+    # periodic in the view angle: append the first view one turn later
+    ext_angles = np.append(sorted_angles, sorted_angles[0] + 2 * np.pi)
+    ext_sino = np.vstack([sorted_sino, sorted_sino[:1]])
+    n_det = fan.det_count
+    scale = float(np.abs(sino).mean()) or 1.0
+
+    def metric(offset: float) -> float:
+        g = fan.with_center_offset(offset)
+        src, d = ray_bundle(g)  # (A, D, 2): origins are the source
+        s_dot_d = np.einsum("adk,adk->ad", src, d)
+        conj_src = src - 2.0 * s_dot_d[..., None] * d  # the other point on the source circle
+        beta = np.arctan2(conj_src[..., 0], -conj_src[..., 1])
+        s_b = np.stack([np.sin(beta), -np.cos(beta)], axis=-1)
+        e_b = np.stack([np.cos(beta), np.sin(beta)], axis=-1)
+        # the conjugate ray runs along -d from conj_src to that view's detector line
+        t = (g.source_origin + g.origin_detector) / np.einsum("adk,adk->ad", s_b, d)
+        u = g.axis_u() - t * np.einsum("adk,adk->ad", e_b, d)
+        col = u / g.det_spacing + (n_det - 1) / 2.0
+        rel = np.mod(beta - sorted_angles[0], 2 * np.pi) + sorted_angles[0]
+        view = np.interp(rel, ext_angles, np.arange(len(ext_angles)))
+        ok = (col >= 0) & (col <= n_det - 1)
+        v0 = np.clip(np.floor(view).astype(np.int64), 0, len(ext_angles) - 2)
+        c0 = np.clip(np.floor(col).astype(np.int64), 0, n_det - 2)
+        wv, wc = view - v0, col - c0
+        conj = (
+            (1 - wv) * (1 - wc) * ext_sino[v0, c0]
+            + (1 - wv) * wc * ext_sino[v0, c0 + 1]
+            + wv * (1 - wc) * ext_sino[v0 + 1, c0]
+            + wv * wc * ext_sino[v0 + 1, c0 + 1]
+        )
+        if not np.any(ok):
+            return np.inf
+        return float(np.mean(((sino - conj)[ok] / scale) ** 2))
+
+    return metric
 
 
 def _golden_section(fn, lo: float, hi: float, tol: float) -> float:  # noqa: ANN001

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from algorithms.geometry import Fan2D, Parallel2D, Parallel3D, VolumeGrid
+from algorithms.geometry import Cone3D, Fan2D, Parallel2D, Parallel3D, VolumeGrid
 from algorithms.phantoms.analytic import Ellipse, Ellipsoid, Polygon, line_integrals
 from algorithms.preprocessing import (
     estimate_center_offset,
@@ -108,10 +108,49 @@ def test_center_offset_in_parallel3d(rng) -> None:
     assert abs(estimate_center_offset(p, truth.with_center_offset(0.0)) + 2.4) <= 0.5
 
 
+@pytest.mark.parametrize("offset", [-3.3, 1.7, 6.25])
+def test_fan_center_offset_from_conjugate_rays(offset, rng) -> None:
+    angles = tuple(math.radians(3.0 * k) for k in range(120))
+    truth = Fan2D(
+        angles=angles,
+        det_count=100,
+        source_origin=100.0,
+        origin_detector=50.0,
+        center_offset=offset,
+        volume=GRID,
+    )
+    sino = _noisy_sinogram(truth, rng)
+    assert abs(estimate_center_offset(sino, truth.with_center_offset(0.0)) - offset) <= 0.5
+
+
+def test_cone_center_offset_from_the_central_row(rng) -> None:
+    grid = VolumeGrid(shape=(8, 64, 64), voxel_size=(1.0, 1.0, 1.0))
+    truth = Cone3D(
+        angles=tuple(math.radians(3.0 * k) for k in range(120)),
+        det_rows=8,
+        det_cols=100,
+        source_origin=100.0,
+        origin_detector=50.0,
+        center_offset=-2.4,
+        volume=grid,
+    )
+    shapes = [Ellipsoid((4.0, -2.0, 0.0), (16.0, 9.0, 5.0), (30.0, 0.0, 0.0), 1.0)]
+    origins, directions = ray_bundle(truth)
+    p = line_integrals(shapes, origins, directions)
+    p += 0.01 * p.std() * rng.standard_normal(p.shape)
+    assert abs(estimate_center_offset(p, truth.with_center_offset(0.0)) + 2.4) <= 0.5
+
+
 def test_center_estimation_rejects_what_it_cannot_do() -> None:
-    fan = Fan2D(angles=(0.0, 1.0), det_count=8, source_origin=10, origin_detector=5, volume=GRID)
-    with pytest.raises(ValueError, match="parallel"):
-        estimate_center_offset(np.zeros((2, 8)), fan)
+    fan = Fan2D(
+        angles=tuple(np.linspace(0, np.pi, 20)),
+        det_count=8,
+        source_origin=10,
+        origin_detector=5,
+        volume=GRID,
+    )
+    with pytest.raises(ValueError, match="full turn"):
+        estimate_center_offset(np.zeros((20, 8)), fan)
     sparse = Parallel2D(angles=tuple(np.linspace(0, 1.0, 10)), det_count=8, volume=GRID)
     with pytest.raises(ValueError, match="180"):
         estimate_center_offset(np.zeros((10, 8)), sparse)
@@ -120,3 +159,5 @@ def test_center_estimation_rejects_what_it_cannot_do() -> None:
     )
     with pytest.raises(ValueError, match="shape"):
         estimate_center_offset(np.zeros((10, 9)), ok)
+    with pytest.raises(ValueError, match="NaN"):
+        estimate_center_offset(np.full((10, 8), np.nan), ok)
