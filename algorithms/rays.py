@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D
+from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
 
 
 def source_positions(geometry: Fan2D | Cone3D) -> np.ndarray:
@@ -75,3 +75,24 @@ def ray_bundle(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
 
 def _unit(vectors: np.ndarray) -> np.ndarray:
     return vectors / np.linalg.norm(vectors, axis=-1, keepdims=True)
+
+
+def volume_intersection(
+    origins: np.ndarray, directions: np.ndarray, grid: VolumeGrid
+) -> tuple[np.ndarray, np.ndarray]:
+    """Ray parameters (t_enter, t_exit) where ``origins + t * directions`` is inside the grid's
+    box (its outer voxel faces), each shaped ``origins.shape[:-1]``; rays that miss it get
+    t_enter > t_exit (slab method). Useful to sample points along rays inside the volume."""
+    o = np.asarray(origins, dtype=np.float64)
+    d = np.asarray(directions, dtype=np.float64)
+    nd = grid.ndim
+    if o.shape[-1] != nd or d.shape != o.shape:
+        raise ValueError(f"rays of shape {o.shape} / {d.shape} do not fit a {nd}D grid")
+    # half extents per world axis x, y[, z] (the grid stores sizes in array order)
+    half = np.array([n * v / 2.0 for n, v in zip(grid.shape, grid.voxel_size, strict=True)])[::-1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-half - o) / d
+        t2 = (half - o) / d
+    lo = np.where(d == 0, np.where(np.abs(o) <= half, -np.inf, np.inf), np.minimum(t1, t2))
+    hi = np.where(d == 0, np.where(np.abs(o) <= half, np.inf, -np.inf), np.maximum(t1, t2))
+    return lo.max(axis=-1), hi.min(axis=-1)

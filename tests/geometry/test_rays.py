@@ -85,3 +85,30 @@ def test_cone3d_central_ray_hits_the_axis() -> None:
     np.testing.assert_allclose(
         60.0 * directions[0, :, 4, 2] / directions[0, :, 4, 1], np.arange(5) - 2.0, atol=1e-12
     )
+
+
+def test_volume_intersection_gives_the_chord_through_the_box() -> None:
+    from algorithms.rays import volume_intersection
+
+    grid = VolumeGrid(shape=(10, 20), voxel_size=(1.0, 0.5))  # box x in [-5, 5], y in [-5, 5]
+    origins = np.array([[0.0, 20.0], [3.0, 0.0], [7.0, 20.0], [-20.0, -20.0]])
+    directions = np.array([[0.0, -1.0], [1.0, 0.0], [0.0, -1.0], [1.0, 1.0]]) / np.array(
+        [[1.0], [1.0], [1.0], [math.sqrt(2)]]
+    )
+    t_in, t_out = volume_intersection(origins, directions, grid)
+    np.testing.assert_allclose((t_out - t_in)[[0, 1, 3]], [10.0, 10.0, 10.0 * math.sqrt(2)])
+    np.testing.assert_allclose(t_in[:2], [15.0, -8.0])
+    assert t_in[2] > t_out[2]  # x = 7 misses the box
+    grid3 = VolumeGrid(shape=(4, 8, 8), voxel_size=(1.0, 1.0, 1.0))
+    geometry = Cone3D(
+        angles=(0.0,),
+        det_rows=3,
+        det_cols=3,
+        source_origin=20.0,
+        origin_detector=10.0,
+        volume=grid3,
+    )
+    o3, d3 = ray_bundle(geometry)
+    t_in3, t_out3 = volume_intersection(o3, d3, grid3)
+    np.testing.assert_allclose(t_in3[0, 1, 1], 16.0)  # the central ray enters at y = -4
+    np.testing.assert_allclose(t_out3[0, 1, 1], 24.0)
