@@ -12,7 +12,7 @@ from typing import Any
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 NPY_SIGNATURE = b"\x93NUMPY"
-FINITE_CHUNK_ELEMENTS = 16 * 1024 * 1024
+FINITE_CHUNK_ELEMENTS = 4 * 1024 * 1024
 
 
 class InvalidDataset(ValueError):
@@ -84,16 +84,31 @@ def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -
 
 
 def _check_finite(data: Any) -> None:
+    """Every value finite, read in blocks of whole projections into one reused buffer.
+
+    A float64 sum is NaN or Inf exactly when a value is (float32 values cannot overflow it),
+    so the common case costs one pass without a boolean temporary.
+    """
     import numpy as np
 
     if data.ndim == 0:
         raise InvalidDataset("data is a scalar, expected (angles, rows, cols)")
-    step = max(1, FINITE_CHUNK_ELEMENTS // max(1, int(np.prod(data.shape[1:]))))
+    if np.dtype(data.dtype).kind != "f" or data.shape[0] == 0:
+        return
+    frame = max(1, int(np.prod(data.shape[1:])))
+    step = max(1, FINITE_CHUNK_ELEMENTS // frame)
+    buffer = np.empty((min(step, data.shape[0]), *data.shape[1:]), dtype=data.dtype)
     for lo in range(0, data.shape[0], step):
-        block = np.asarray(data[lo : lo + step])
-        if block.dtype.kind == "f" and not np.isfinite(block).all():
+        hi = min(lo + step, data.shape[0])
+        block = buffer[: hi - lo]
+        if hasattr(data, "read_direct"):
+            data.read_direct(block, np.s_[lo:hi])
+        else:
+            block[...] = data[lo:hi]
+        if not np.isfinite(block.sum(dtype=np.float64)):
+            bad = np.argwhere(~np.isfinite(block))[0]
             raise InvalidDataset(
-                f"data contains NaN or Inf (in projections {lo}..{lo + len(block) - 1})"
+                f"data contains NaN or Inf (first at index {[lo + int(bad[0]), *map(int, bad[1:])]})"
             )
 
 

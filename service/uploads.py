@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import hashlib
+import queue
 import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
 from fastapi import Request
+from fastapi.concurrency import run_in_threadpool
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from service.errors import Problem
@@ -31,6 +34,45 @@ class Received:
     fields: dict[str, str] = field(default_factory=dict)
 
 
+class _Writer:
+    """Writes and hashes chunks on a thread (both release the GIL), so parsing the next chunk of the
+    request overlaps with the disk; the bounded queue keeps memory flat when the disk is slower."""
+
+    def __init__(self, target: Path, depth: int = 64) -> None:
+        self.digest = hashlib.sha256()
+        self.out: BinaryIO = open(target, "wb")  # noqa: SIM115 - closed by close()
+        self.queue: queue.Queue[bytes | None] = queue.Queue(maxsize=depth)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, daemon=True, name="upload-writer")
+        self.thread.start()
+
+    def _run(self) -> None:
+        while (chunk := self.queue.get()) is not None:
+            if self.error is None:
+                try:
+                    self.out.write(chunk)
+                    self.digest.update(chunk)
+                except BaseException as exc:  # reported by close()
+                    self.error = exc
+
+    async def put(self, chunk: bytes) -> None:
+        try:
+            self.queue.put_nowait(chunk)
+        except queue.Full:
+            await run_in_threadpool(self.queue.put, chunk)
+
+    def put_sync(self, chunk: bytes) -> None:
+        self.queue.put(chunk)
+
+    def close(self) -> str:
+        self.queue.put(None)
+        self.thread.join()
+        self.out.close()
+        if self.error is not None:
+            raise self.error
+        return self.digest.hexdigest()
+
+
 class _SizeGuard:
     def __init__(self, limit: int) -> None:
         self.limit = limit
@@ -51,13 +93,14 @@ def check_declared_length(request: Request, limit: int) -> None:
 
 async def receive_raw(request: Request, target: Path, limit: int) -> Received:
     """The request body is the file."""
-    guard, digest = _SizeGuard(limit), hashlib.sha256()
-    with open(target, "wb") as out:
+    guard, writer = _SizeGuard(limit), _Writer(target)
+    try:
         async for chunk in request.stream():
             guard.add(len(chunk))
-            digest.update(chunk)
-            out.write(chunk)
-    return Received(filename=target.name, size=guard.total, sha256=digest.hexdigest())
+            await writer.put(chunk)
+    finally:
+        digest = writer.close()
+    return Received(filename=target.name, size=guard.total, sha256=digest)
 
 
 async def receive_multipart(request: Request, target: Path, limit: int) -> Received:
@@ -66,12 +109,12 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     boundary = options.get(b"boundary")
     if not boundary:
         raise Problem(400, "multipart/form-data without a boundary")
-    guard, digest = _SizeGuard(limit), hashlib.sha256()
+    guard, writer = _SizeGuard(limit), _Writer(target)
     got = Received()
     state: dict[str, Any] = {"name": None, "filename": None, "header": b"", "value": b"", "buf": []}
     headers: dict[bytes, bytes] = {}
-    out: BinaryIO = open(target, "wb")  # noqa: SIM115 - closed in finally
     seen_file = False
+    pending: list[bytes] = []
 
     def on_part_begin() -> None:
         headers.clear()
@@ -99,8 +142,7 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
         if state["name"] == "file":
             seen_file = True
             guard.add(len(chunk))
-            digest.update(chunk)
-            out.write(chunk)
+            pending.append(chunk)
         else:
             state["buf"].append(chunk)
             if sum(len(b) for b in state["buf"]) > MAX_FORM_FIELD:
@@ -129,14 +171,19 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     try:
         async for chunk in request.stream():
             parser.write(chunk)
+            for piece in pending:
+                await writer.put(piece)
+            pending.clear()
         parser.finalize()
+        for piece in pending:
+            writer.put_sync(piece)
     finally:
-        out.close()
+        digest = writer.close()
     if not seen_file and not got.filename:
         raise Problem(
             422,
             "multipart upload without a 'file' field",
             errors=[{"field": "file", "message": "required"}],
         )
-    got.size, got.sha256 = guard.total, digest.hexdigest()
+    got.size, got.sha256 = guard.total, digest
     return got
