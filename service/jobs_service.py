@@ -86,6 +86,7 @@ def submit_job(
         ) from exc
     params_json = params.model_dump(mode="json")
     _iteration_limits(params_json, settings.max_iterations)
+    _check_references(params_json, principal, store)
     dataset = store.get_dataset(body.dataset_id)
     if dataset is None or (not principal.is_admin and dataset.owner != principal.name):
         raise Problem(
@@ -175,6 +176,36 @@ def submit_job(
     else:
         executor.submit(row.id, queue)
     return row, True
+
+
+REFERENCE_PARAMS = {"calibration": "calibration.json"}
+
+
+def _check_references(params: dict[str, Any], principal: Principal, store: Store) -> None:
+    """A reference parameter (e.g. ``calibration``) names a succeeded job of the same owner.
+
+    The id scheme: the id of the job that wrote the artifact (``job_...``), or
+    ``job_.../<artifact name>``; workers resolve it to the file with ``ctx.resolve_reference``.
+    """
+    for key, artifact in REFERENCE_PARAMS.items():
+        value = params.get(key)
+        if not isinstance(value, str) or not value:
+            continue
+        job_id, _, name = value.partition("/")
+        row = store.get_job(job_id)
+        if row is None or (not principal.is_admin and row.owner != principal.name):
+            raise Problem(
+                422,
+                f"params.{key}: no job {job_id!r}",
+                errors=[{"field": f"params.{key}", "message": "unknown job"}],
+            )
+        if row.state != "succeeded":
+            raise Problem(
+                422,
+                f"params.{key}: job {job_id} is {row.state}, not succeeded",
+                errors=[{"field": f"params.{key}", "message": "not succeeded"}],
+            )
+        del name, artifact  # the artifact's presence is checked by the worker when it resolves it
 
 
 def _slab_plan(

@@ -347,6 +347,7 @@ class Store:
                     lease_expires=now + timedelta(seconds=lease_seconds),
                     attempts=JobRow.attempts + 1,
                     started=func.coalesce(JobRow.started, now),
+                    progress={"fraction": 0.0, "stage": "starting", "message": ""},
                 )
                 .execution_options(synchronize_session=False)
             )

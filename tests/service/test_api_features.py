@@ -294,3 +294,40 @@ def test_slab_assembly_stacks_volumes(settings: Settings) -> None:
         assert fh["volume"].attrs["algorithm"] == "fbp"
     assert vol[:2].max() == 0 and vol[2:].min() == 1
     assert not (storage.job_dir("job_p") / ".slabs").exists()
+
+
+def test_reference_ids_resolve_to_artifacts(
+    client: TestClient, dataset: dict[str, Any], settings: Settings
+) -> None:
+    from service.auth import Principal
+    from service.errors import Problem
+    from service.jobs_service import _check_references
+    from workers.storage import Storage
+    from workers.store import Store
+    from workers.tasks import _resolver
+
+    job = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "params": {"iterations": 1, "seconds_per_iteration": 0},
+        },
+    ).json()
+    wait_state(client, job["id"], ("succeeded",))
+    store, storage = Store(settings.store_url), Storage(settings.data_dir)
+    resolve = _resolver(store, storage)
+    assert resolve(f"{job['id']}/run.json") == storage.job_dir(job["id"]) / "run.json"
+    with pytest.raises(ValueError, match="calibration.json"):
+        resolve(job["id"])  # default artifact of a reference: calibration.json
+    with pytest.raises(ValueError, match="not a succeeded job"):
+        resolve("job_unknown")
+    me = Principal("local", frozenset({"read", "submit"}))
+    _check_references({"calibration": job["id"]}, me, store)
+    with pytest.raises(Problem) as err:
+        _check_references({"calibration": "job_unknown"}, me, store)
+    assert err.value.status == 422 and err.value.extra["errors"][0]["field"] == "params.calibration"
+    with pytest.raises(Problem):
+        _check_references(
+            {"calibration": job["id"]}, Principal("other", frozenset({"read"})), store
+        )
