@@ -18,7 +18,8 @@ Run from the repository root: ``python -m benchmarks.bench_recon [--quick]``. Pr
 - TV weight: lambda = 1.6 * sqrt(angles) * max(eta, 0.005) * rms(y), i.e. proportional to the
   per-pixel noise of A^T e; the gain 1.6 was tuned once on Shepp-Logan 256^2, 30 angles, eta 0.02
   (lambda in {0.01, 0.02, 0.03, 0.05, 0.1, 0.3} -> PSNR best at 0.05), and kept for every case.
-- Times: medians over repeats (3, or 1 when one run exceeds 2 s) after a warm-up call, with torch
+- Times: medians of 3 warm runs after a discarded first run; a single cold run (caches and set-up
+  included, e.g. SART's subset operators) when that first run exceeds 2 s. Torch
   and numba on ``--threads`` threads (default 1: on this shared 2-core machine, two threads made
   small torch ops ~50x slower through oversubscription; ASTRA's CPU code is single-threaded).
   Ratios to ASTRA are measured in the same run.
@@ -57,16 +58,18 @@ TV_ITERATIONS = 200
 
 
 def median_time(fn: Callable[[], Any], repeats: int = 3) -> tuple[Any, float]:
-    """(result, median seconds) after one warm-up call; a single timed run when it is slow."""
-    out = fn()
+    """(result, seconds): a single cold run when it takes over 2 s (caches included), else the
+    median of ``repeats`` warm runs after discarding the first."""
     start = time.perf_counter()
     out = fn()
-    times = [time.perf_counter() - start]
-    if times[0] < 2.0:
-        for _ in range(repeats - 1):
-            start = time.perf_counter()
-            out = fn()
-            times.append(time.perf_counter() - start)
+    first = time.perf_counter() - start
+    if first >= 2.0:
+        return out, first
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - start)
     return out, statistics.median(times)
 
 
@@ -123,6 +126,7 @@ def run_case(
     clean = fitted.line_integrals(*ray_bundle(geometry))
     y_np = _noisy(clean, eta, seed)
     y = torch.from_numpy(y_np)
+    make_projector(geometry).forward(torch.zeros(geometry.volume.shape))  # build the matrix once
     rows: list[dict[str, Any]] = []
 
     def record(
@@ -256,6 +260,23 @@ def _targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _summary(
+    rows: list[dict[str, Any]], args: argparse.Namespace, extra: dict[str, Any]
+) -> dict[str, Any]:
+    return {
+        "machine": platform.platform(),
+        "threads": args.threads,
+        **extra,
+        "tv_gain": TV_GAIN,
+        "time_ratio_to_astra": {
+            name: _ratio(rows, name)
+            for name in ("fbp ram-lak", "fbp hann", "sirt x100", "cgls x20", "sart 1 sweep random")
+        },
+        "targets": _targets(rows),
+        "rows": rows,
+    }
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="64^2 grid subset and one target case")
@@ -283,24 +304,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         _print(case_rows)
         print(flush=True)
         rows.extend(case_rows)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(_summary(rows, args, {"partial": True}), indent=2))
 
-    result = {
-        "machine": platform.platform(),
-        "threads": args.threads,
-        "astra": with_astra,
-        "skimage_theta_sign": theta_sign,
-        "tv_gain": TV_GAIN,
-        "wall_seconds": round(time.perf_counter() - started, 1),
-        "time_ratio_to_astra": {
-            "fbp ram-lak": _ratio(rows, "fbp ram-lak"),
-            "fbp hann": _ratio(rows, "fbp hann"),
-            "sirt x100": _ratio(rows, "sirt x100"),
-            "cgls x20": _ratio(rows, "cgls x20"),
-            "sart 1 sweep random": _ratio(rows, "sart 1 sweep random"),
+    result = _summary(
+        rows,
+        args,
+        {
+            "astra": with_astra,
+            "skimage_theta_sign": theta_sign,
+            "wall_seconds": round(time.perf_counter() - started, 1),
         },
-        "targets": _targets(rows),
-        "rows": rows,
-    }
+    )
     print("time ratio to ASTRA (median over cases):", result["time_ratio_to_astra"])
     print("targets:", result["targets"])
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -101,3 +101,29 @@ def test_sart_random_order_beats_sequential_after_one_sweep():
     }
     assert quality["random"] > quality["sequential"] + 4.0, quality
     assert quality["golden"] > quality["sequential"] + 4.0, quality
+
+
+def test_tv_beats_sirt_and_fbp_on_few_noisy_angles():
+    from algorithms.recon import fbp, tv
+
+    grid = VolumeGrid(shape=(48, 48), voxel_size=(1.0, 1.0))
+    shapes = [
+        Ellipse(center=(0.0, 0.0), axes=(20.0, 15.0), value=1.0),
+        Ellipse(center=(5.0, 3.0), axes=(6.0, 4.0), angle_deg=30.0, value=-0.5),
+        Ellipse(center=(-7.0, -4.0), axes=(3.0, 3.0), value=0.5),
+    ]
+    geometry = Parallel2D(
+        angles=tuple(np.linspace(0, np.pi, 15, endpoint=False)), volume=grid, det_count=64
+    )
+    clean = line_integrals(shapes, *ray_bundle(geometry))
+    noise = np.random.default_rng(7).standard_normal(clean.shape)
+    y = torch.tensor(
+        clean + 0.02 * np.linalg.norm(clean) / np.linalg.norm(noise) * noise, dtype=torch.float32
+    )
+    truth = rasterize(shapes, grid)
+    op = make_projector(geometry)
+    lam = 1.6 * np.sqrt(15) * 0.02 * float(torch.sqrt(torch.mean(y**2)))
+    q_tv = psnr(tv(op, y, lam, iterations=300).image.numpy(), truth)
+    q_sirt = psnr(sirt(op, y, 100).image.numpy(), truth)
+    q_fbp = psnr(fbp(geometry, y).numpy(), truth)
+    assert q_tv > q_sirt + 1.0 and q_tv > q_fbp + 3.0, (q_tv, q_sirt, q_fbp)
