@@ -10,7 +10,6 @@ or Poisson counts N0 exp(-p) per bin.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -95,16 +94,26 @@ class SpectralPhantom:
             out += lac[:, None, None] * inside[None]
         return out.astype(np.float32)
 
-    def sinograms(self, geometry: Parallel2D) -> np.ndarray:
-        """Exact line integrals (bins, angles, detector) for a parallel2d geometry."""
-        theta = geometry.angles_array()
-        s = geometry.det_centers() - geometry.axis_u()
-        out = np.zeros((len(self.edges_kev) - 1, len(theta), s.size))
+    def line_integrals(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+        """Exact integrals (bins, *rays) along 2D rays (origins, unit directions (..., 2))."""
+        out = np.zeros((len(self.edges_kev) - 1, *origins.shape[:-1]))
         for lac, x, y, r in self._disks():
-            offset = s[None, :] - (x * np.cos(theta)[:, None] + y * np.sin(theta)[:, None])
-            chord = 2.0 * np.sqrt(np.clip(r * r - offset * offset, 0.0, None))
-            out += lac[:, None, None] * chord[None]
+            # distance from the disk centre to each ray: |(c - o) x d|
+            dist = (x - origins[..., 0]) * directions[..., 1] - (y - origins[..., 1]) * directions[
+                ..., 0
+            ]
+            chord = 2.0 * np.sqrt(np.clip(r * r - dist * dist, 0.0, None))
+            out += lac.reshape(-1, *([1] * chord.ndim)) * chord[None]
         return out
+
+    def sinograms(self, geometry: Any) -> np.ndarray:
+        """Exact line integrals (bins, *geometry.data_shape) for any 2D geometry."""
+        from algorithms.rays import ray_bundle
+
+        if geometry.ndim != 2:
+            raise ValueError(f"spectral phantoms are 2D; got a {geometry.type} geometry")
+        origins, directions = ray_bundle(geometry)
+        return self.line_integrals(origins, directions)
 
     def geometry(self, num_angles: int, detector: int | None = None) -> Parallel2D:
         """Equally spaced parallel-beam angles over [0, pi), one detector pixel per voxel."""
@@ -196,47 +205,69 @@ def rod_references(phantom: SpectralPhantom) -> list[dict[str, Any]]:
     ]
 
 
-def write_spectral_dataset(
-    path: str | Path, sinograms: np.ndarray, geometry_json: dict[str, Any], edges_kev: np.ndarray
-) -> Path:
-    """Spectral Data Exchange file (contract §2): /exchange/data (bins, angles, 1, detector), energies."""
-    import json
-
-    import h5py
-
-    path = Path(path)
-    data = np.asarray(sinograms, dtype=np.float32)
-    tmp = path.with_name(f".{path.name}.part")
-    with h5py.File(tmp, "w") as h5:
-        h5["/exchange/data"] = data[:, :, None, :]
-        angles = geometry_json.get("angles_deg")
-        if isinstance(angles, list):
-            h5["/exchange/theta"] = np.asarray(angles, dtype=np.float64)
-        h5["/exchange/energy_kev"] = bin_centers(edges_kev)
-        h5["/exchange/energy_edges_kev"] = np.asarray(edges_kev, dtype=np.float64)
-        h5["/tomoseg/geometry"] = json.dumps(geometry_json)
-    tmp.replace(path)
-    return path
-
-
-def _demo(kind: str, size: int = 128) -> SpectralPhantom:
+def _on_grid(kind: str, grid: VolumeGrid, units: str, group: int) -> SpectralPhantom:
+    """A demo phantom scaled to a square 2D grid (rod radius 7 % of the width)."""
+    if grid.ndim != 2 or grid.shape[0] != grid.shape[1]:
+        raise ValueError(f"spectral phantoms need a square 2D volume, got shape {grid.shape}")
+    size = grid.shape[0]
     radius = size * 18.0 / 256
     if kind == "calibration":
-        return calibration_phantoms(size, radius)[0]
-    if kind == "bag":
-        names = ["Water 2", "POM-H", "Aluminum", "PET", "Ethanol 40%"]
+        phantoms = calibration_phantoms(size, radius)
+    elif kind == "test":
+        phantoms = test_phantoms(size, radius)
+    else:
+        names = ["Water 2", "POM-H", "Aluminum", "PET", "Hyd. Peroxide"]
         mats = [find_material(n) for n in names]
-        return SpectralPhantom(
-            rods=ring_layout(mats, size, radius, ring=0.25 * size),
-            size=size,
-            container=Container(find_material("PMMA"), 0.47 * size, 0.44 * size),
+        phantoms = [
+            SpectralPhantom(
+                rods=ring_layout(mats, size, radius, ring=0.25 * size),
+                size=size,
+                container=Container(find_material("PMMA"), 0.47 * size, 0.44 * size),
+            )
+        ]
+    if not 0 <= group < len(phantoms):
+        raise ValueError(f"{kind} phantom group {group} outside 0..{len(phantoms) - 1}")
+    ph = phantoms[group]
+    return SpectralPhantom(
+        rods=ph.rods, size=size, voxel_size=grid.voxel_size[0], units=units, container=ph.container
+    )
+
+
+def _provider(kind: str):  # noqa: ANN202 - returns the simulate provider
+    def provide(request: Any) -> Any:
+        from algorithms.simulate import SimulatedData
+
+        geometry = request.geometry
+        group = int(request.options.get("group", 0))
+        ph = _on_grid(kind, geometry.volume, geometry.units, group)
+        clean = ph.sinograms(geometry).astype(np.float32)
+        labels = ph.labels().astype(np.uint8)
+        attenuations = np.stack(
+            [np.zeros(len(ph.edges_kev) - 1)]
+            + [rod.material.lac(ph.edges_kev) / per_cm_factor(ph.units) for rod in ph.rods]
+        ).astype(np.float32)
+        return SimulatedData(
+            geometry=geometry,
+            clean=clean,
+            volume=ph.image(request.supersample),
+            labels=labels,
+            attenuations=attenuations,
+            materials=("air", *(rod.material.name for rod in ph.rods)),
+            energies_kev=bin_centers(ph.edges_kev),
+            meta={
+                "energy_edges_kev": [float(e) for e in ph.edges_kev],
+                "references": rod_references(ph),
+                "group": group,
+            },
         )
-    return test_phantoms(size, radius)[0]
+
+    return provide
 
 
-# For ``tomoseg simulate``: name -> factory of a SpectralPhantom.
+# For ``tomoseg simulate`` (algorithms.simulate providers): the Table 2 rods in groups of five
+# (option ``group`` 0-3), the Table 3 rods (groups 0-2), and a PMMA "bag" with a threat inside.
 PHANTOMS = {
-    "spectral-calibration": lambda: _demo("calibration"),
-    "spectral-test": lambda: _demo("test"),
-    "spectral-bag": lambda: _demo("bag"),
+    "spectral-calibration": _provider("calibration"),
+    "spectral-test": _provider("test"),
+    "spectral-bag": _provider("bag"),
 }
