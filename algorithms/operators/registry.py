@@ -78,6 +78,17 @@ def _cone3d() -> LinearOperator:
     return Cone3DProjector(geometry)
 
 
+def _matrix_free(factory: Callable[[], LinearOperator]) -> Callable[[], LinearOperator]:
+    """The matrix-free ray-driven projector of the geometry another entry uses."""
+
+    def build() -> LinearOperator:
+        from algorithms.operators._raydriven import RayDrivenProjector
+
+        return RayDrivenProjector(factory().geometry)  # type: ignore[attr-defined]
+
+    return build
+
+
 def _gradient2d() -> LinearOperator:
     from algorithms.operators.gradient import Gradient2D
 
@@ -96,6 +107,9 @@ REGISTRY: list[tuple[str, Callable[[], LinearOperator]]] = [
     ("projector-parallel3d", _parallel3d),
     ("projector-parallel3d-row-interpolation", _parallel3d_rows),
     ("projector-cone3d", _cone3d),
+    ("projector-parallel2d-matrix-free", _matrix_free(_parallel2d)),
+    ("projector-fan2d-matrix-free", _matrix_free(_fan2d)),
+    ("projector-parallel3d-matrix-free", _matrix_free(_parallel3d_rows)),
     ("gradient2d", _gradient2d),
     ("gradient3d", _gradient3d),
 ]

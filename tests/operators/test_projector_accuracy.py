@@ -129,3 +129,31 @@ def test_parallel3d_rows_interpolate_between_slices() -> None:
     proj = make_projector(geometry).forward(vol)[0, :, 5]
     # detector rows at heights -3, -1, 1, 3 look between slices (0.5, 2.5, 4.5, 6.5)
     torch.testing.assert_close(proj, torch.tensor([0.5, 2.5, 4.5, 6.5]))
+
+
+@pytest.mark.parametrize("case", ["parallel2d-offset", "fan2d", "parallel3d"])
+def test_matrix_free_projector_equals_the_matrix(case: str) -> None:
+    geometry, _ = ACCURACY_CASES[case]
+    matrix = make_projector(geometry, method="matrix")
+    free = make_projector(geometry, method="matrix-free")
+    assert type(matrix) is not type(free)
+    gen = torch.Generator().manual_seed(4)
+    x = torch.rand(matrix.domain_shape, generator=gen)
+    y = torch.rand(matrix.range_shape, generator=gen)
+    torch.testing.assert_close(free.forward(x), matrix.forward(x), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(free.adjoint(y), matrix.adjoint(y), rtol=1e-4, atol=1e-4)
+
+
+def test_auto_method_goes_matrix_free_for_huge_problems() -> None:
+    from algorithms.operators._raydriven import RayDrivenProjector
+    from algorithms.operators.projector import MATRIX_ENTRY_LIMIT, matrix_entries
+
+    big = Parallel2D(
+        angles=_angles(1500, 180),
+        det_count=2048,
+        volume=VolumeGrid(shape=(2048, 2048), voxel_size=(1.0, 1.0)),
+    )
+    assert matrix_entries(big) > MATRIX_ENTRY_LIMIT
+    assert isinstance(make_projector(big), RayDrivenProjector)  # nothing is built up front
+    with pytest.raises(ValueError, match="method"):
+        make_projector(big, method="dense")  # type: ignore[arg-type]
