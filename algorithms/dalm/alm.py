@@ -82,9 +82,14 @@ class ALM:
         """Labels at the pixel centres of an (ny, nx) grid spanning the domain (uint8)."""
         return rasterize_labels(self, shape)
 
-    def image(self, shape: tuple[int, int]) -> np.ndarray:
-        """Piecewise-constant attenuation image on an (ny, nx) grid spanning the domain."""
-        return self.attenuations[self.rasterize(shape)].astype(np.float32)
+    def image(self, shape: tuple[int, int], supersample: int = 4) -> np.ndarray:
+        """Attenuation image on an (ny, nx) grid spanning the domain: each pixel the mean of
+        supersample^2 point samples of the piecewise-constant ALM (its area average, as the
+        phantoms' truth rasters are made); ``supersample=1`` gives attenuations[labels]."""
+        ny, nx = shape
+        s = max(1, int(supersample))
+        fine = self.attenuations[self.rasterize((ny * s, nx * s))]
+        return fine.reshape(ny, s, nx, s).mean(axis=(1, 3)).astype(np.float32)
 
 
 def triangle_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:

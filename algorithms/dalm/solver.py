@@ -32,7 +32,7 @@ class DALMParams:
     alpha: float = 8.0
     pdhg_iterations: int = 200
     l1: float = 4.0
-    lam: float = 1.0  # curve-length weight against the normalised data term (see docs/dalm.md)
+    lam: float = 0.3  # curve-length weight against the normalised data term (see docs/dalm.md)
     tau: float = 0.2
     max_iterations: int = 500
     tol: float = 0.005
@@ -115,11 +115,11 @@ def interface_forces(
     unit = vec / np.maximum(length, 1e-12)[:, None]
     normal = np.stack([unit[:, 1], -unit[:, 0]], axis=1)  # right of a -> b: out of the left label
     jump = alm.attenuations[left] - alm.attenuations[right]
-    # per-interface preconditioning: jump * R / jump^2 is the chord error R / jump, so every
-    # interface converges at the same rate whatever its contrast (|jump| floored at a quarter of
-    # the largest attenuation so near-equal materials do not explode)
-    floor = 0.25 * float(np.max(np.abs(alm.attenuations)))
-    gain = jump / np.maximum(jump**2, floor**2)
+    # per-interface preconditioning: jump * R / (|jump| mu_max) keeps the push's sign and makes a
+    # low-contrast interface move as fast as it may (a full jump^2 scaling was unstable on foams:
+    # rays through many small holes add up their errors)
+    mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
+    gain = np.sign(jump) / mu_max
     weighted = (gain * length)[:, None] * normal
     push = np.zeros((n_vert, 2))
     weight = np.zeros(n_vert)
@@ -286,7 +286,8 @@ def dalm(
             ).sum()
         )
         energy = 0.5 * float(np.sum(residual**2)) * scale + params.lam * length
-        step = max(step * 0.5, 1.0 / 64) if energy > previous_energy else min(1.0, step * 1.1)
+        rose = energy > previous_energy * (1.0 + 1e-4)
+        step = max(step * 0.5, 1.0 / 16) if rose else min(1.0, step * 1.1)
         previous_energy = energy
         verts, disp, magnitude = interface_forces(
             alm, r_sum, params.tau * step, params.lam, 1.0 / n_angles, (edges, left, right)

@@ -1,0 +1,297 @@
+"""DALM benchmark: paper A Table I (PSNR/SSIM vs noise), limited angle Dice, fan beam, Table II timing.
+
+Baselines measured in the same run on the same data: SART (10 random-order sweeps), TV (PDHG,
+scale-free weight) and TV followed by k-means into the phantom's materials. Data are exact
+analytic line integrals of the foundation's five material phantoms (no inverse crime: DALM's
+mesh cannot represent the disks and ellipses exactly), 30 angles over 180 degrees, 256 detector
+pixels; the truth is the phantom rasterised on the 256^2 grid (4x4 supersampled, i.e. a
+downscaled finer image). Run: ``python -m benchmarks.bench_dalm [--quick]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from algorithms.dalm import DALMParams, dalm
+from algorithms.dalm.init import kmeans_1d
+from algorithms.geometry import Fan2D, Parallel2D, VolumeGrid
+from algorithms.metrics import dice, psnr, ssim
+from algorithms.operators.projector import make_projector
+from algorithms.phantoms.materials import material_phantoms
+from algorithms.recon.sart import sart
+from algorithms.recon.tv import tv
+from algorithms.simulate import default_geometry, simulate_dataset
+
+RESULTS = Path(__file__).parent / "results" / "dalm.json"
+PAPER_TABLE_I = {  # eta: (SART psnr, TVR-DART psnr, DALM psnr, SART ssim, TVR-DART ssim, DALM ssim)
+    0.00: (24.5, 24.2, 24.8, 0.88, 0.96, 0.97),
+    0.01: (23.8, 22.7, 24.7, 0.84, 0.93, 0.97),
+    0.02: (22.4, 19.4, 24.1, 0.76, 0.82, 0.96),
+    0.03: (20.8, 19.0, 23.1, 0.70, 0.81, 0.90),
+}
+TV_RELATIVE = 0.01  # TV weight relative to mean |A^T y| (the classic pipeline's default)
+
+
+def parallel(n: int, angles: int = 30, lo_deg: float = 0.0, hi_deg: float = 180.0) -> Parallel2D:
+    theta = np.deg2rad(np.linspace(lo_deg, hi_deg, angles, endpoint=False))
+    return Parallel2D(
+        angles=tuple(theta), det_count=n, volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0))
+    )
+
+
+def _save_partial(obj: dict) -> None:
+    """Results so far (a long run that is cut short still leaves its rows)."""
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.with_suffix(".partial.json").write_text(json.dumps(obj, indent=1))
+
+
+def run_baselines(
+    geometry: Any, data: np.ndarray, materials: int
+) -> dict[str, tuple[np.ndarray, float]]:
+    """SART, TV and TV + k-means images with their times (seconds)."""
+    op = make_projector(geometry)
+    y = torch.as_tensor(data, dtype=torch.float32)
+    out: dict[str, tuple[np.ndarray, float]] = {}
+    t0 = time.perf_counter()
+    img = sart(op, y, iterations=10, order="random", seed=0).image.numpy()
+    out["SART"] = (img, time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    lam = TV_RELATIVE * float(op.adjoint(y).abs().mean())
+    img_tv = tv(op, y, lam, iterations=200).image.numpy()
+    t_tv = time.perf_counter() - t0
+    out["TV"] = (img_tv, t_tv)
+    t0 = time.perf_counter()
+    flat = img_tv.ravel().astype(np.float64)
+    labels, centres = kmeans_1d(flat, materials, fixed_zero=True)
+    out["TV+kmeans"] = (
+        centres[labels].reshape(img_tv.shape).astype(np.float32),
+        t_tv + time.perf_counter() - t0,
+    )
+    return out
+
+
+def segment(image: np.ndarray, materials: int) -> np.ndarray:
+    """Labels of an image by k-means into ``materials`` (background pinned at 0)."""
+    labels, _ = kmeans_1d(image.ravel().astype(np.float64), materials, fixed_zero=True)
+    return labels.reshape(image.shape)
+
+
+def mesh_sizes(alm: Any) -> dict[str, int]:
+    edges = {
+        tuple(sorted(e))
+        for t in alm.triangles.tolist()
+        for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+    }
+    return {
+        "vertices": len(alm.vertices),
+        "edges": len(edges),
+        "faces": len(alm.triangles),
+        "interface_vertices": int(alm.interface_vertices().sum()),
+    }
+
+
+def table_i(n: int, phantoms: list[str], etas: list[float]) -> list[dict]:
+    rows = []
+    lib = material_phantoms()
+    geometry = parallel(n)
+    for name in phantoms:
+        for eta in etas:
+            sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+            materials = len(sim.attenuations)
+            truth = sim.volume
+            base = run_baselines(geometry, sim.data, materials)
+            t0 = time.perf_counter()
+            res = dalm(sim.data, geometry, DALMParams(materials=materials))
+            t_dalm = time.perf_counter() - t0
+            row: dict[str, Any] = {"phantom": name, "eta": eta, "materials": materials}
+            images = {k: v[0] for k, v in base.items()}
+            images["DALM"] = res.alm.image((n, n))
+            times = {k: v[1] for k, v in base.items()}
+            times["DALM"] = t_dalm
+            for method, img in images.items():
+                row[method] = {
+                    "psnr": psnr(img, truth),
+                    "ssim": ssim(img, truth),
+                    "seconds": times[method],
+                }
+            row["DALM"]["iterations"] = len(res.convergence)
+            row["DALM"]["timings"] = res.timings
+            row["DALM"]["mesh"] = mesh_sizes(res.alm)
+            rel = np.abs(res.alm.attenuations[1:] - sim.attenuations[1:]) / sim.attenuations[1:]
+            row["DALM"]["attenuation_error_max"] = float(rel.max())
+            rows.append(row)
+            _save_partial({"table_i": rows})
+            print(
+                f"  {name:16s} eta={eta:.2f}  "
+                + "  ".join(f"{m} {row[m]['psnr']:.1f}/{row[m]['ssim']:.3f}" for m in images)
+                + f"  DALM {t_dalm:.1f}s ({len(res.convergence)} it)",
+                flush=True,
+            )
+    return rows
+
+
+def limited_angle(n: int, name: str, ranges: list[float]) -> list[dict]:
+    rows = []
+    phantom = material_phantoms()[name]
+    for half in ranges:
+        geometry = parallel(n, 30, -half, half)
+        sim = simulate_dataset(phantom, geometry, noise=0.0, seed=0)
+        materials = len(sim.attenuations)
+        base = run_baselines(geometry, sim.data, materials)
+        res = dalm(sim.data, geometry, DALMParams(materials=materials))
+        seg = {"SART": segment(base["SART"][0], materials), "TV": segment(base["TV"][0], materials)}
+        seg["DALM"] = res.alm.rasterize((n, n))
+        row: dict[str, Any] = {"phantom": name, "range_deg": [-half, half]}
+        for method, labels in seg.items():
+            row[method] = {str(k): dice(labels, sim.labels, k) for k in range(1, materials)}
+        rows.append(row)
+        print(
+            f"  {name} [-{half:.0f}, {half:.0f}] deg  "
+            + "  ".join(f"{m} Dice min {min(row[m].values()):.3f}" for m in seg),
+            flush=True,
+        )
+    return rows
+
+
+def fan_beam(n: int, phantoms: list[str], eta: float) -> list[dict]:
+    rows = []
+    lib = material_phantoms()
+    geometry = default_geometry("fan2d", size=n, angles=30, arc_deg=360.0)
+    assert isinstance(geometry, Fan2D)
+    for name in phantoms:
+        sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+        materials = len(sim.attenuations)
+        base = run_baselines(geometry, sim.data, materials)
+        res = dalm(sim.data, geometry, DALMParams(materials=materials))
+        images = {k: v[0] for k, v in base.items()}
+        images["DALM"] = res.alm.image((n, n))
+        row: dict[str, Any] = {"phantom": name, "eta": eta}
+        for method, img in images.items():
+            row[method] = {"psnr": psnr(img, sim.volume), "ssim": ssim(img, sim.volume)}
+        rows.append(row)
+        print(
+            f"  fan {name:16s} eta={eta:.2f}  "
+            + "  ".join(f"{m} {row[m]['psnr']:.1f}/{row[m]['ssim']:.3f}" for m in images),
+            flush=True,
+        )
+    return rows
+
+
+def summarise(rows: list[dict], etas: list[float]) -> list[dict]:
+    out = []
+    methods = ("SART", "TV", "TV+kmeans", "DALM")
+    for eta in etas:
+        sel = [r for r in rows if r["eta"] == eta]
+        entry: dict[str, Any] = {"eta": eta}
+        for m in methods:
+            entry[m] = {
+                "psnr": statistics.mean(r[m]["psnr"] for r in sel),
+                "ssim": statistics.mean(r[m]["ssim"] for r in sel),
+                "seconds_median": statistics.median(r[m]["seconds"] for r in sel),
+            }
+        entry["dalm_time_ratio_to_sart"] = statistics.median(
+            r["DALM"]["seconds"] / r["SART"]["seconds"] for r in sel
+        )
+        out.append(entry)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument(
+        "--quick", action="store_true", help="128^2, two phantoms, two noise levels"
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    names = list(material_phantoms())
+    if args.quick:
+        n, phantoms, etas, ranges, fan_names = (
+            128,
+            ["two_materials", "three_materials"],
+            [0.0, 0.03],
+            [60.0],
+            ["two_materials"],
+        )
+    else:
+        n, phantoms, etas, ranges, fan_names = (
+            256,
+            names,
+            [0.0, 0.01, 0.02, 0.03],
+            [60.0, 45.0],
+            names,
+        )
+    started = time.perf_counter()
+    print(f"Table I ({n}^2, 30 angles over 180 deg, PSNR/SSIM):", flush=True)
+    rows = table_i(n, phantoms, etas)
+    summary = summarise(rows, etas)
+    print("Limited angle (three_materials, 30 angles):", flush=True)
+    limited = limited_angle(n, "three_materials", ranges)
+    print("Fan beam (30 angles over 360 deg, eta = 0.01):", flush=True)
+    fan = fan_beam(n, fan_names, 0.01)
+    print()
+    print(
+        "mean over phantoms       PSNR (dB)                         SSIM                              paper A Table I (SART / TVR-DART / DALM)"
+    )
+    print("eta    SART   TV     TV+km  DALM   SART   TV     TV+km  DALM   PSNR            SSIM")
+    for s in summary:
+        paper = PAPER_TABLE_I.get(s["eta"])
+        ptxt = (
+            f"{paper[0]:.1f}/{paper[1]:.1f}/{paper[2]:.1f}  {paper[3]:.2f}/{paper[4]:.2f}/{paper[5]:.2f}"
+            if paper
+            else ""
+        )
+        print(
+            f"{s['eta']:.2f}  "
+            + " ".join(f"{s[m]['psnr']:6.2f}" for m in ("SART", "TV", "TV+kmeans", "DALM"))
+            + " "
+            + " ".join(f"{s[m]['ssim']:6.3f}" for m in ("SART", "TV", "TV+kmeans", "DALM"))
+            + f"   {ptxt}"
+        )
+    print()
+    print(
+        "time per phantom (median s): "
+        + ", ".join(
+            f"eta {s['eta']:.2f}: SART {s['SART']['seconds_median']:.1f} TV {s['TV']['seconds_median']:.1f} "
+            f"DALM {s['DALM']['seconds_median']:.1f} (x{s['dalm_time_ratio_to_sart']:.1f} SART)"
+            for s in summary
+        )
+    )
+    foam = [r for r in rows if r["phantom"] == "foam" and r["eta"] == 0.0]
+    if foam:
+        t = foam[0]["DALM"]["timings"]
+        mesh = foam[0]["DALM"]["mesh"]
+        print(
+            f"Table II (foam, l1 = 4): init {t['initialisation']:.1f} s, projection+estimates "
+            f"{t['projection_and_estimates']:.1f} s, deformation {t['deformation']:.1f} s, total "
+            f"{t['total']:.1f} s; mesh {mesh}"
+        )
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(
+        json.dumps(
+            {
+                "size": n,
+                "angles": 30,
+                "quick": args.quick,
+                "table_i": rows,
+                "summary": summary,
+                "limited_angle": limited,
+                "fan_beam": fan,
+                "paper_table_i": {str(k): v for k, v in PAPER_TABLE_I.items()},
+                "seconds": time.perf_counter() - started,
+            },
+            indent=1,
+        )
+    )
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
