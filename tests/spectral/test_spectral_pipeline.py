@@ -1,0 +1,137 @@
+"""The spectral jobs end to end: spectral-calibrate writes calibration.json, spectral classifies a bag slice."""
+
+import json
+
+import numpy as np
+import pytest
+
+from algorithms.geometry_schema import geometry_to_json
+from algorithms.io.exchange import write_data_exchange
+from algorithms.spectral.classify import classify_regions, segment_regions
+from algorithms.spectral.library import build_library, find_material
+from algorithms.spectral.materials import bin_centers
+from algorithms.spectral.phantoms import SpectralPhantom, add_noise, ring_layout, rod_references
+from workers.catalog import get_entry
+from workers.params.spectral import SpectralCalibrateParams, SpectralParams
+from workers.pipelines.context import JobContext
+from workers.pipelines.spectral import run
+
+SIZE = 40
+EDGES = np.linspace(33.2, 132.4, 7)  # 6 bins keep the job small
+CALIBRATION = ["Water", "PTFE", "Aluminum 2", "Graphite", "Methanol", "PMMA"]
+BAG = ["Water 2", "Hyd. Peroxide"]
+
+
+def _phantom(names: list[str]) -> SpectralPhantom:
+    rods = ring_layout([find_material(n) for n in names], SIZE, rod_radius=4.5, ring=12.0)
+    return SpectralPhantom(rods=rods, size=SIZE, voxel_size=1.0, edges_kev=EDGES)
+
+
+def _write(path, phantom: SpectralPhantom, sigma: float = 0.0):
+    geometry = phantom.geometry(16)
+    data = add_noise(phantom.sinograms(geometry), sigma=sigma, seed=2)
+    write_data_exchange(
+        path,
+        data.astype(np.float32),
+        np.rad2deg(geometry.angles_array()),
+        geometry_json=geometry_to_json(geometry),
+        energies_kev=bin_centers(EDGES),
+        energy_edges_kev=EDGES,
+    )
+    return path
+
+
+@pytest.fixture(scope="module")
+def calibration_file(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cal")
+    phantom = _phantom(CALIBRATION)
+    data = _write(root / "rods.h5", phantom)
+    params = SpectralCalibrateParams(
+        references=rod_references(phantom), iterations=120, **{"lambda": 2.0}
+    )
+    summary = run(JobContext(dataset_path=data, outdir=root / "out"), params)
+    assert summary["materials"] == len(CALIBRATION)
+    return root / "out" / "calibration.json", summary
+
+
+def test_calibrate_job_writes_calibration_json(calibration_file):
+    path, summary = calibration_file
+    doc = json.loads(path.read_text())
+    assert doc["id"] == summary["calibration_id"]
+    assert len(doc["p"]) == len(doc["c"]) == 6
+    assert doc["zeff_convention"] == "self-consistent"
+    assert doc["zeff_exponent"] == pytest.approx(doc["n"] - 1.0)
+    assert [m["name"] for m in doc["materials"]] == CALIBRATION
+    assert doc["residuals"]["rho_e_mean_abs_relative"] < 0.05
+    assert (path.parent / "volume.h5").exists() and (path.parent / "convergence.json").exists()
+
+
+def test_spectral_job_classifies_and_alarms_on_peroxide(calibration_file, tmp_path):
+    cal_path, summary = calibration_file
+    data = _write(tmp_path / "bag.h5", _phantom(BAG))
+    params = SpectralParams(calibration=str(cal_path), iterations=120, maps=True, **{"lambda": 2.0})
+    out = tmp_path / "out"
+    result = run(JobContext(dataset_path=data, outdir=out), params)
+    doc = json.loads((out / "classification.json").read_text())
+    assert doc["decision"] in ("alarm", "clear", "abort") and doc["reason"]
+    assert doc["calibration"]["id"] == summary["calibration_id"]
+    assert doc["calibration"]["zeff_exponent"] == pytest.approx(doc["calibration"]["n"] - 1)
+    assert len(doc["regions"]) == 2
+    names = sorted(r["match"]["material"] for r in doc["regions"])
+    assert names[0].startswith("Hyd. Peroxide") and names[1].startswith("Water")
+    assert doc["decision"] == "alarm" and result["alarms"] == 1
+    for key in ("region", "pixels", "centroid", "lac", "rho_e", "z_eff", "match", "alarm"):
+        assert key in doc["regions"][0]
+    for name in ("segmentation.h5", "volume.h5", "material_maps.h5", "convergence.json"):
+        assert (out / name).exists()
+    # same input, same output (timings aside)
+    again = run(JobContext(dataset_path=data, outdir=tmp_path / "again"), params)
+    doc2 = json.loads((tmp_path / "again" / "classification.json").read_text())
+    assert doc2["regions"] == doc["regions"] and again["decision"] == result["decision"]
+
+
+def test_malformed_calibration_file_is_rejected(tmp_path):
+    data = _write(tmp_path / "bag.h5", _phantom(BAG))
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"format": "tomoseg.spectral.calibration/1", "p": [1.0]}))
+    with pytest.raises(ValueError, match="lacks"):
+        run(
+            JobContext(dataset_path=data, outdir=tmp_path / "o"),
+            SpectralParams(calibration=str(bad)),
+        )
+    with pytest.raises(ValueError, match="not found"):
+        run(
+            JobContext(dataset_path=data, outdir=tmp_path / "o"),
+            SpectralParams(calibration=str(tmp_path / "missing.json")),
+        )
+
+
+def test_params_are_validated_and_catalogued():
+    assert get_entry("spectral").input_kind == "spectral"
+    assert get_entry("spectral-calibrate").params is SpectralCalibrateParams
+    with pytest.raises(ValueError):
+        SpectralParams(calibration="x", regularizer="l0")  # type: ignore[arg-type]
+    with pytest.raises(ValueError):
+        SpectralCalibrateParams(references=[])
+    with pytest.raises(ValueError):
+        SpectralParams(calibration="x", colour="red")  # type: ignore[call-arg]
+    assert SpectralParams(calibration="x", **{"lambda": 5.0}).lambda_value() == 5.0
+
+
+def test_decision_aborts_on_bin_mismatch_and_clears_without_threats(calibration_file):
+    from algorithms.spectral.simcad import Calibration
+
+    cal = Calibration.from_json(json.loads(calibration_file[0].read_text()))
+    library, rules = build_library()
+    images = np.zeros((3, 20, 20))
+    _, decision = classify_regions(images, np.zeros((20, 20), int), cal, library, rules)
+    assert decision["decision"] == "abort" and "bins" in decision["reason"]
+    # a noise-free water disk in 1/cm on the calibration's bins: clear
+    water = find_material("Water").lac(EDGES)
+    yy, xx = np.mgrid[0:30, 0:30]
+    disk = (yy - 15) ** 2 + (xx - 15) ** 2 <= 64
+    images = water[:, None, None] * disk[None]
+    labels = segment_regions(images)
+    regions, decision = classify_regions(images, labels, cal, library, rules)
+    assert len(regions) == 1 and regions[0]["match"]["material"].startswith("Water")
+    assert decision["decision"] == "clear"
