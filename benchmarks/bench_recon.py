@@ -91,6 +91,12 @@ def tv_weight(y: np.ndarray, angles: int, eta: float) -> float:
     return TV_GAIN * math.sqrt(angles) * max(eta, 0.005) * float(np.sqrt(np.mean(y**2)))
 
 
+def _warm_up() -> None:
+    """Load the numba kernels (JIT or disk cache) before anything is timed."""
+    tiny = _geometry(16, 8)
+    fbp(tiny, np.zeros(tiny.data_shape, dtype=np.float32))
+
+
 def _skimage_theta_sign() -> float:
     """+1 or -1: which skimage angle direction matches ours (checked on an off-centre disk)."""
     from skimage.transform import iradon
@@ -286,6 +292,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     with_astra = _astra.astra_available()
+    _warm_up()
     theta_sign = _skimage_theta_sign()
     phantoms = {"shepp_logan": shepp_logan_phantom(), "foam": material_phantoms()["foam"]}
 

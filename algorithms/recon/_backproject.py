@@ -12,12 +12,17 @@ s = (sin t, -cos t) the ray direction and e_u = (cos t, sin t) the detector axis
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numba
 import numpy as np
 import torch
 import torch.nn.functional as functional
+
+# numba's default 'workqueue' threading layer aborts the process when two Python threads launch
+# parallel kernels at once (e.g. two jobs in a threaded executor): serialise the launches
+_KERNEL_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -119,6 +124,11 @@ def backproject(q: torch.Tensor, plan: BackprojectionPlan) -> torch.Tensor:
 def _backproject_numba(q: torch.Tensor, plan: BackprojectionPlan) -> torch.Tensor:
     qa = np.ascontiguousarray(q.detach().numpy(), dtype=np.float32)
     args = [a.astype(np.float32) for a in (plan.cos, plan.sin, plan.xs, plan.ys)]
+    with _KERNEL_LOCK:
+        return _run_kernel(qa, args, plan)
+
+
+def _run_kernel(qa: np.ndarray, args: list[np.ndarray], plan: BackprojectionPlan) -> torch.Tensor:
     if qa.ndim == 2:
         out = np.zeros((plan.ys.size, plan.xs.size), dtype=np.float32)
         _bp2d(qa, *args, plan.col_scale, plan.col_offset, plan.source_origin, out)  # type: ignore[call-arg]
