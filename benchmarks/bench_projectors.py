@@ -24,7 +24,7 @@ import torch
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
 from algorithms.operators._sparse import clear_matrix_cache
-from algorithms.operators.projector import make_projector
+from algorithms.operators.projector import Method, make_projector
 from algorithms.phantoms.analytic import line_integrals, rasterize
 from algorithms.phantoms.shepp_logan import shepp_logan_3d_phantom, shepp_logan_phantom
 from algorithms.rays import ray_bundle
@@ -42,6 +42,20 @@ def median_time(fn: Callable[[], Any], repeats: int) -> float:
     return statistics.median(times)
 
 
+def interleaved_medians(fns: dict[str, Callable[[], Any]], repeats: int) -> dict[str, float]:
+    """Median time of each function, measured round-robin so that load changes on the shared
+    machine hit every contender alike."""
+    for fn in fns.values():
+        fn()  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
 def _angles(count: int, stop_deg: float) -> tuple[float, ...]:
     return tuple(math.radians(stop_deg * k / count) for k in range(count))
 
@@ -57,43 +71,54 @@ def _phantom(geometry: Geometry):
 
 
 def bench_case(
-    name: str, geometry: Geometry, astra_kind: str | None, repeats: int, accuracy: bool
+    name: str,
+    geometry: Geometry,
+    astra_kind: str | None,
+    repeats: int,
+    accuracy: bool,
+    method: Method = "auto",
 ) -> dict[str, Any]:
     """Build time, forward and adjoint medians of ours (and ASTRA's when it applies)."""
     clear_matrix_cache()
     start = time.perf_counter()
-    op = make_projector(geometry)
+    op = make_projector(geometry, method=method)
     x = torch.from_numpy(rasterize(_phantom(geometry), geometry.volume, supersample=4))
     y = op.forward(x)  # builds lazily created tensors too
     build = time.perf_counter() - start
     row: dict[str, Any] = {
         "case": name,
+        "method": method,
         "volume": list(geometry.volume.shape),
         "data": list(geometry.data_shape),
         "build_s": build,
-        "forward_s": median_time(lambda: op.forward(x), repeats),
-        "adjoint_s": median_time(lambda: op.adjoint(y), repeats),
     }
+    contenders: dict[str, Callable[[], Any]] = {
+        "forward_s": lambda: op.forward(x),
+        "adjoint_s": lambda: op.adjoint(y),
+    }
+    exact = None
     if accuracy:
         origins, directions = ray_bundle(geometry)
         exact = line_integrals(_phantom(geometry), origins, directions)
         row["rel_rms_vs_exact"] = _rel_rms(y.numpy(), exact)
-    if astra_kind is not None:
-        from algorithms import _astra
+    from algorithms import _astra
 
-        if _astra.astra_available():
-            assert isinstance(geometry, Parallel2D | Fan2D)
-            with _astra.Session2D(geometry, astra_kind) as session:
-                image = x.numpy()
-                sino = session.fp(image)
-                row["astra_kind"] = astra_kind
-                row["astra_forward_s"] = median_time(lambda: session.fp(image), repeats)
-                row["astra_adjoint_s"] = median_time(lambda: session.bp(sino), repeats)
-                row["forward_ratio"] = row["forward_s"] / row["astra_forward_s"]
-                row["adjoint_ratio"] = row["adjoint_s"] / row["astra_adjoint_s"]
-                row["rel_rms_vs_astra"] = _rel_rms(y.numpy(), sino)
-                if accuracy:
-                    row["astra_rel_rms_vs_exact"] = _rel_rms(sino, exact)
+    if astra_kind is not None and _astra.astra_available():
+        assert isinstance(geometry, Parallel2D | Fan2D)
+        with _astra.Session2D(geometry, astra_kind) as session:
+            image = x.numpy()
+            sino = session.fp(image)
+            row["astra_kind"] = astra_kind
+            row["rel_rms_vs_astra"] = _rel_rms(y.numpy(), sino)
+            if exact is not None:
+                row["astra_rel_rms_vs_exact"] = _rel_rms(sino, exact)
+            contenders["astra_forward_s"] = lambda: session.fp(image)
+            contenders["astra_adjoint_s"] = lambda: session.bp(sino)
+            row.update(interleaved_medians(contenders, repeats))
+        row["forward_ratio"] = row["forward_s"] / row["astra_forward_s"]
+        row["adjoint_ratio"] = row["adjoint_s"] / row["astra_adjoint_s"]
+    else:
+        row.update(interleaved_medians(contenders, repeats))
     return row
 
 
@@ -119,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
-    n2, n3, repeats = (128, 48, 3) if args.quick else (256, 128, 7)
+    n2, n3, repeats = (128, 48, 3) if args.quick else (256, 128, 11)
     grid2 = VolumeGrid(shape=(n2, n2), voxel_size=(1.0, 1.0))
     grid3 = VolumeGrid(shape=(n3, n3, n3), voxel_size=(1.0, 1.0, 1.0))
     parallel = Parallel2D(angles=_angles(180, 180), det_count=n2, volume=grid2)
@@ -144,6 +169,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         bench_case("parallel2d linear", parallel, "linear", repeats, True),
         bench_case("parallel2d vs strip", parallel, "strip", repeats, True),
         bench_case("fan2d", fan, "line_fanflat", repeats, True),
+        bench_case("parallel2d free", parallel, "linear", repeats, True, method="matrix-free"),
     ]
     r3 = bench_case("parallel3d", par3, None, max(1, repeats // 3), False)
     r3.update(bench_slice_baseline(par3, repeats))
