@@ -157,3 +157,21 @@ def test_auto_method_goes_matrix_free_for_huge_problems() -> None:
     assert isinstance(make_projector(big), RayDrivenProjector)  # nothing is built up front
     with pytest.raises(ValueError, match="method"):
         make_projector(big, method="dense")  # type: ignore[arg-type]
+
+
+@pytest.mark.cuda
+@pytest.mark.parametrize("case", list(ACCURACY_CASES))
+@pytest.mark.parametrize("method", ["auto", "matrix-free"])
+def test_cuda_projector_matches_cpu(case: str, method: str) -> None:
+    if not torch.cuda.is_available():
+        pytest.skip("no CUDA device")
+    geometry, _ = ACCURACY_CASES[case]
+    cpu = make_projector(geometry, method=method)  # type: ignore[arg-type]
+    gpu = make_projector(geometry, device="cuda", method=method)  # type: ignore[arg-type]
+    gen = torch.Generator().manual_seed(6)
+    x = torch.rand((2, *cpu.domain_shape), generator=gen)
+    y = torch.rand((2, *cpu.range_shape), generator=gen)
+    fx = gpu.forward(x.cuda())
+    assert fx.device.type == "cuda"
+    torch.testing.assert_close(fx.cpu(), cpu.forward(x), rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(gpu.adjoint(y.cuda()).cpu(), cpu.adjoint(y), rtol=1e-4, atol=1e-4)
