@@ -180,11 +180,15 @@ def time_per_iteration(
     return statistics.median(times)
 
 
+_OUTPUT = [RESULTS]
+
+
 def save(results: dict[str, Any]) -> None:
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS.with_suffix(".json.part")
+    out = _OUTPUT[0]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.part")
     tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(RESULTS)
+    tmp.replace(out)
 
 
 def print_table(title: str, header: list[str], rows: list[list[Any]]) -> None:
@@ -243,7 +247,7 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     geometry = geometry_for(args.ablation_size)
     data, truth = simulate(material_phantoms()["fine_features"], geometry, 0.0)
     short = FitSettings(
-        iterations=args.ablation_iterations,
+        iterations=max(1, args.ablation_iterations),
         lam=1e-4,  # the paper's ablation value (§3.2)
         batch_size=512,
         learning_rate=1e-3,
@@ -307,7 +311,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-iterations", type=int, default=None)
     parser.add_argument("--ablation-compiled", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--results", type=Path, default=RESULTS, help="JSON file to (re)write")
     args = parser.parse_args(argv)
+    _OUTPUT[0] = args.results
     args.size = args.size or (128 if args.quick else 512)
     args.phantoms = args.phantoms or (["fine"] if args.quick else ["fine", "simple", "foam"])
     args.ablation_size = args.ablation_size or (64 if args.quick else 128)
@@ -317,8 +323,8 @@ def main(argv: list[str] | None = None) -> int:
         args.iterations = 750
     torch.set_num_threads(args.threads)
     results: dict[str, Any] = {}
-    if RESULTS.exists():
-        results = json.loads(RESULTS.read_text())
+    if args.results.exists():
+        results = json.loads(args.results.read_text())
     results["machine"] = {
         "platform": platform.platform(),
         "processor": platform.processor(),
@@ -327,7 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     results["paper"] = {"table1_phantom2": PAPER_TABLE1, "table2": PAPER_TABLE2}
     results["paper"]["table3_gpu_s_per_iter"] = PAPER_TABLE3
-    results["args"] = vars(args)
+    results["args"] = {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()}
     if "table1" in args.parts:
         part_table1(args, results)
     if "ablation" in args.parts:
