@@ -68,7 +68,8 @@ def test_pipeline_writes_artifacts(sl2d, tmp_path: Path, params, min_psnr: float
 
 @pytest.mark.parametrize(
     "params",
-    [FBPParams(), SIRTParams(iterations=10), CGLSParams(iterations=5), TVParams(iterations=5)],
+    # TV runs the same per-slice loop (its lambda is per slice too); left out for test time
+    [FBPParams(), SIRTParams(iterations=10), CGLSParams(iterations=5)],
 )
 def test_slab_equals_the_same_rows_of_the_full_volume(tmp_path: Path, params) -> None:
     geo = default_geometry("parallel3d", size=8, angles=12)

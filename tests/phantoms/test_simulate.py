@@ -45,9 +45,9 @@ def test_gaussian_noise_level_is_exact_and_seeded() -> None:
     noisy = add_gaussian_noise(p, 0.03, np.random.default_rng(1))
     assert np.linalg.norm(noisy - p) / np.linalg.norm(p) == pytest.approx(0.03, rel=1e-5)
     geo = default_geometry("parallel2d", size=16, angles=8)
-    a = simulate("foam", SimulationRequest(geometry=geo, noise=0.02, seed=5))
-    b = simulate("foam", SimulationRequest(geometry=geo, noise=0.02, seed=5))
-    c = simulate("foam", SimulationRequest(geometry=geo, noise=0.02, seed=6))
+    a = simulate("ring", SimulationRequest(geometry=geo, noise=0.02, seed=5))
+    b = simulate("ring", SimulationRequest(geometry=geo, noise=0.02, seed=5))
+    c = simulate("ring", SimulationRequest(geometry=geo, noise=0.02, seed=6))
     np.testing.assert_array_equal(a.data, b.data)
     assert not np.array_equal(a.data, c.data)
 
