@@ -371,9 +371,17 @@ def simulate_dataset(
     noise: float = 0.0,
     photons: float | None = None,
     seed: int = 0,
+    poisson: float | None = None,
     **options: Any,
 ) -> SimulatedData:
-    """Convenience: ``phantom`` is a name or a ``LabelledPhantom``; returns noisy data and truth."""
+    """Convenience: ``phantom`` is a name or a ``LabelledPhantom``; returns noisy data and truth.
+
+    ``poisson`` is the architecture page's name for ``photons`` (incident photons per ray).
+    """
+    if poisson is not None:
+        if photons is not None and photons != poisson:
+            raise ValueError("give photons or poisson, not both")
+        photons = poisson
     request = SimulationRequest(
         geometry=geometry, noise=noise, photons=photons, seed=seed, options=options
     )

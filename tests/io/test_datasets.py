@@ -201,3 +201,26 @@ def test_error_bad_geometry_and_missing_sidecar(tmp_path: Path, rng: np.random.G
         load_dataset(tmp_path / "bad.npy")
     assert isinstance(DatasetError("x"), ValueError)
     json.dumps(inspect_dataset(tmp_path / "a.h5"))  # JSON-safe for the service
+
+
+@pytest.mark.parametrize("kind", ["fan2d", "cone3d"])
+def test_divergent_geometries_round_trip(tmp_path: Path, kind: str) -> None:
+    from algorithms.io.exchange import write_simulated
+
+    geo = default_geometry(kind, size=12, angles=6)
+    sim = simulate("shepp_logan", SimulationRequest(geometry=geo))
+    path, _ = write_simulated(tmp_path / "d.h5", sim)
+    ds = load_dataset(path)
+    assert ds.geometry.type == kind and ds.data.shape == geo.data_shape
+    np.testing.assert_array_equal(ds.data, sim.data)
+
+
+def test_auto_centre_on_a_limited_arc_uses_the_centre_of_mass_fit(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=48, angles=60, arc_deg=120).with_center_offset(-1.5)
+    sim = simulate("six_materials", SimulationRequest(geometry=geo))
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    write_data_exchange(tmp_path / "l.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
+    ds = load_dataset(tmp_path / "l.h5")
+    assert ds.meta["center_offset_method"] == "centre-of-mass"
+    assert abs(ds.meta["center_offset_used"] + 1.5) < 0.5
