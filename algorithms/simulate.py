@@ -56,7 +56,8 @@ class SimulationRequest:
     ``geometry.volume``). ``noise``: relative Gaussian level eta = ||e|| / ||p|| (0 = none).
     ``photons``: incident photons per ray N0 for Poisson noise with flat/dark fields (None = no
     Poisson; not combinable with ``noise``). ``seed``: seeds every random choice (noise, and random
-    phantoms such as the foam). ``supersample``: sub-samples per voxel axis of the truth raster.
+    phantoms such as the foam). ``supersample``: sub-samples per voxel axis of the truth raster
+    (halved for 3D phantoms).
     ``flats`` / ``darks``: number of flat and dark frames written with Poisson data;
     ``dark_counts``: mean dark signal. ``options``: provider-specific settings (e.g. ``holes``).
     """
@@ -305,7 +306,9 @@ def simulate_labelled_phantom(phantom: Any, request: SimulationRequest) -> Simul
     fitted = phantom.fitted_to(grid)
     clean = phantom_line_integrals(fitted.line_integrals, fitted.ndim, geo)
     if fitted.ndim == grid.ndim:
-        volume = fitted.rasterize(grid, supersample=request.supersample)
+        # 3D: supersample^3 samples per voxel; halving keeps a 128^3 truth to seconds, not minutes
+        ss = request.supersample if grid.ndim == 2 else max(1, request.supersample // 2)
+        volume = fitted.rasterize(grid, supersample=ss)
         labels = fitted.label_map(grid)
     else:
         volume = np.broadcast_to(
