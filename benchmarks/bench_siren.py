@@ -130,7 +130,11 @@ def run_siren(
 
     result = fit_siren(geometry, data, settings=settings, callback=on_report)
     image = result.function.sample()
+    # Voxel means (2x2 points per pixel), the discretisation of the area-averaged truth raster.
+    means = quality(result.function.sample(supersample=2), truth)
     return {
+        "voxel_mean_psnr": means["psnr"],
+        "voxel_mean_ssim": means["ssim"],
         "method": label,
         "seconds": result.seconds,
         "seconds_per_iteration": result.seconds_per_iteration,

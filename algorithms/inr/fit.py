@@ -108,18 +108,34 @@ class ImplicitVolume:
         self.model.train(was_training)
         return (out * self.value_scale).reshape(pts.shape[:-1])
 
-    def sample(self, grid: VolumeGrid | None = None, upsample: int = 1) -> np.ndarray:
+    def sample(
+        self, grid: VolumeGrid | None = None, upsample: int = 1, supersample: int = 1
+    ) -> np.ndarray:
         """The function at the voxel centres of ``grid`` (default: the reconstruction grid,
-        ``upsample`` times finer per axis over the same extent), float32 (ny, nx) / (nz, ny, nx)."""
-        if upsample < 1:
-            raise ValueError(f"upsample must be >= 1, got {upsample}")
+        ``upsample`` times finer per axis over the same extent), float32 (ny, nx) / (nz, ny, nx).
+
+        ``supersample`` > 1 returns voxel means instead: the average of supersample^d points on a
+        regular sub-grid of each voxel (the discretisation of an area-averaged ground truth).
+        """
+        if upsample < 1 or supersample < 1:
+            raise ValueError(
+                f"upsample and supersample must be >= 1, got {upsample}, {supersample}"
+            )
         grid = grid or self.grid
         if upsample > 1:
             grid = grid.with_shape(tuple(n * upsample for n in grid.shape))
-        axes = [grid.x_centers(), grid.y_centers()]
+        if supersample > 1:
+            fine = grid.with_shape(tuple(n * supersample for n in grid.shape))
+            values = self.sample(fine)
+            blocks: list[int] = []
+            for n in grid.shape:
+                blocks += [n, supersample]
+            axes = tuple(range(1, 2 * grid.ndim, 2))
+            return values.reshape(blocks).mean(axis=axes, dtype=np.float64).astype(np.float32)
+        axes_world = [grid.x_centers(), grid.y_centers()]
         if grid.ndim == 3:
-            axes.append(grid.z_centers())
-        mesh = np.meshgrid(*axes[::-1], indexing="ij")  # array order (z,) y, x
+            axes_world.append(grid.z_centers())
+        mesh = np.meshgrid(*axes_world[::-1], indexing="ij")  # array order (z,) y, x
         points = np.stack(mesh[::-1], axis=-1)  # world (x, y[, z]) per voxel
         return self.evaluate(points).cpu().numpy().astype(np.float32)
 

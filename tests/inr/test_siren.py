@@ -222,3 +222,29 @@ def test_saved_weights_reproduce_the_volume_bit_for_bit(tmp_path):
         assert after.shape == tuple(3 * [16, 16][i] if upsample == 3 else 16 for i in range(2))
         assert np.array_equal(before, after)
     assert np.any(before > 0)
+
+
+def test_parallel3d_fits_one_3d_network_and_samples_the_volume():
+    grid = VolumeGrid(shape=(4, 12, 12), voxel_size=(1.0, 1.0, 1.0))
+    geometry = Parallel3D(angles=_angles(6), det_rows=4, det_cols=12, volume=grid)
+    ball = [Ellipse(center=(0.0, 0.0), axes=(4.0, 4.0))]  # a cylinder along z
+    o, d = ray_bundle(geometry)
+    data = line_integrals(ball, o[..., :2], d[..., :2])
+    settings = FitSettings(iterations=40, batch_size=64, samples=12, learning_rate=3e-3)
+    result = fit_siren(geometry, data, network=SirenConfig(width=16), settings=settings)
+    assert result.function.model.config.in_features == 3
+    volume = result.function.sample()
+    assert volume.shape == (4, 12, 12) and np.all(np.isfinite(volume))
+    # the centre of the cylinder is denser than the corners after a short fit
+    assert volume[:, 5:7, 5:7].mean() > volume[:, :2, :2].mean()
+
+
+def test_supersampled_sample_is_the_mean_of_the_finer_grid():
+    geometry, data, _ = _disk_problem(8, 4)
+    result = fit_siren(
+        geometry, data, network=SirenConfig(width=8), settings=FitSettings(iterations=2)
+    )
+    fine = result.function.sample(upsample=2)
+    coarse = result.function.sample(supersample=2)
+    expected = fine.reshape(8, 2, 8, 2).mean(axis=(1, 3))
+    np.testing.assert_allclose(coarse, expected, rtol=1e-6, atol=1e-7)

@@ -43,6 +43,9 @@ class SirenParams(AlgorithmParams):
     width: Annotated[int, Field(ge=4, le=2048)] = 128
     depth: Annotated[int, Field(ge=0, le=16, description="hidden width x width layers")] = 3
     upsample: Annotated[int, Field(ge=1, le=8, description="volume.h5 grid refinement")] = 1
+    supersample: Annotated[int, Field(ge=1, le=8)] = Field(
+        1, description="store voxel means of supersample^d points instead of centre values"
+    )
     seed: Annotated[int, Field(ge=0)] = 0
 
 

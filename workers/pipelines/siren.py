@@ -74,7 +74,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
     )
     ctx.progress(stage="sample", fraction=_FIT, message=f"upsample {params.upsample}")
     function = result.function
-    volume = function.sample(upsample=params.upsample)
+    volume = function.sample(upsample=params.upsample, supersample=params.supersample)
     grid = function.grid.with_shape(volume.shape) if params.upsample > 1 else function.grid
 
     ctx.progress(stage="write", fraction=0.95, message="volume.h5")
