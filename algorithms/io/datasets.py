@@ -30,7 +30,7 @@ from typing import Any, Literal
 import h5py
 import numpy as np
 
-from algorithms.geometry import Geometry, Parallel3D, VolumeGrid
+from algorithms.geometry import Cone3D, Geometry, Parallel3D, VolumeGrid
 from algorithms.geometry_schema import GeometrySpec, geometry_to_json, parse_geometry
 
 PathLike = str | os.PathLike[str]
@@ -423,6 +423,47 @@ def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float
     return _com_center_offset(data, geometry), "centre-of-mass"
 
 
+CENTER_PROBE_ROWS = 16
+
+
+def _center_probe(
+    src: _Source,
+    spec: GeometrySpec,
+    shape: tuple[int, ...],
+    slab: tuple[int, int] | None,
+    data: np.ndarray,
+) -> tuple[np.ndarray, Geometry]:
+    """The data the centre is estimated on, and their geometry.
+
+    3D: the central ``CENTER_PROBE_ROWS`` detector rows of the *whole* detector, read from the
+    file when the slab lacks them, so that every slab of a job (and the full job) finds the same
+    axis; parallel3d rows are summed into one parallel2d sinogram. Spectral data: the first bin.
+    """
+    geo = spec.to_geometry(0.0)
+    if geo.ndim == 2:
+        return (data[0] if data.ndim == 3 else data), geo
+    n_rows = shape[-2]
+    c0 = max(0, n_rows // 2 - CENTER_PROBE_ROWS // 2)
+    c1 = min(n_rows, c0 + CENTER_PROBE_ROWS)
+    lo, hi = slab or (0, n_rows)
+    if lo <= c0 and c1 <= hi:
+        probe = data[..., c0 - lo : c1 - lo, :]
+    else:
+        raw = _read_frames(src, (c0, c1))
+        white, dark = _read_field(src, "white", (c0, c1)), _read_field(src, "dark", (c0, c1))
+        probe = (
+            raw.astype(np.float32)
+            if white is None or dark is None
+            else _flat_dark_log(raw, white, dark)
+        )
+    if probe.ndim == 4:
+        probe = probe[0]
+    if isinstance(geo, Parallel3D):
+        return probe.sum(axis=1), geo.slice_geometry()
+    assert isinstance(geo, Cone3D)
+    return probe, replace(geo, det_rows=c1 - c0)
+
+
 def _slab_geometry(geometry: Geometry, rows: tuple[int, int]) -> Geometry:
     """A parallel3d geometry cut to detector rows [r0, r1) and the matching volume slices."""
     if not isinstance(geometry, Parallel3D):
@@ -532,8 +573,8 @@ def _load(
         if center_offset is not None:
             offset_used = float(center_offset)
         else:
-            probe = data[0] if spectral else data
-            offset_used, center_method = _estimate_center_offset(probe, spec.to_geometry(0.0))
+            probe, probe_geo = _center_probe(src, spec, shape, slab, data)
+            offset_used, center_method = _estimate_center_offset(probe, probe_geo)
     geo = spec.to_geometry(center_offset=offset_used)
     full_json = geometry_to_json(geo)
     if slab is not None:

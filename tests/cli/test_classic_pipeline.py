@@ -91,3 +91,22 @@ def test_auto_centre_is_resolved_and_reported(tmp_path: Path) -> None:
     summary = run(JobContext(dataset_path=data_path, outdir=tmp_path, geometry=auto), FBPParams())
     assert summary["center_offset_estimated"]
     assert abs(summary["center_offset_used"] - 1.5) < 0.5
+
+
+def test_every_slab_finds_the_same_auto_centre(tmp_path: Path) -> None:
+    geo = default_geometry("parallel3d", size=16, angles=40).with_center_offset(1.0)
+    sim = simulate("shepp_logan_3d", SimulationRequest(geometry=geo))
+    data_path, _ = write_simulated(tmp_path / "a.h5", sim)
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    used = []
+    for rows in (None, (0, 4), (12, 16)):
+        out = tmp_path / f"o{rows}"
+        used.append(
+            run(
+                JobContext(dataset_path=data_path, outdir=out, geometry=auto, rows=rows),
+                FBPParams(),
+            )["center_offset_used"]
+        )
+    assert used[0] == used[1] == used[2]
+    assert abs(used[0] - 1.0) < 0.5
