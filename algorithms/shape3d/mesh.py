@@ -129,6 +129,8 @@ def remesh(
     and checked to be a closed manifold with positive volume; when it is not, the input is
     returned unchanged with ``ok`` False (the caller records it).
     """
+    import warnings
+
     import pyacvd
     import pyvista as pv
 
@@ -136,18 +138,20 @@ def remesh(
     f = np.asarray(faces, dtype=np.int64)
     target_vertices = max(12, int(target_faces) // 2 + 2)
     try:
-        poly = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
-        clus = pyacvd.Clustering(poly)
-        # ACVD needs several input vertices per cluster.
-        while clus.mesh.n_points < 4 * target_vertices:
-            clus.subdivide(2)
-        clus.cluster(target_vertices)
-        out = clus.create_mesh()
-        nv = np.asarray(out.points, dtype=np.float64)
-        nf = np.asarray(out.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
-        tm = trimesh.Trimesh(nv, nf, process=True)
-        trimesh.repair.fix_normals(tm)
-        nv, nf = np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pyacvd uses deprecated pyvista accessors
+            poly = pv.PolyData(v, np.hstack([np.full((len(f), 1), 3), f]).ravel())
+            clus = pyacvd.Clustering(poly)
+            # ACVD needs several input vertices per cluster.
+            while clus.mesh.n_points < 4 * target_vertices:
+                clus.subdivide(2)
+            clus.cluster(target_vertices)
+            out = clus.create_mesh()
+            nv = np.asarray(out.points, dtype=np.float64)
+            nf = np.asarray(out.faces).reshape(-1, 4)[:, 1:].astype(np.int64)
+            tm = trimesh.Trimesh(nv, nf, process=True)
+            trimesh.repair.fix_normals(tm)
+            nv, nf = np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
     except Exception:  # noqa: BLE001 - any remesher failure falls back to the input mesh
         return v, f, False
     if not is_closed_manifold(nf) or mesh_volume(nv, nf) <= 0:

@@ -24,6 +24,7 @@ Implementation (pure torch, the same code on CPU and CUDA):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -146,7 +147,7 @@ class MeshProjector:
         self,
         geometry: Parallel3D | Cone3D,
         device: str | torch.device = "cpu",
-        max_candidates: int = 4_000_000,
+        max_candidates: int = 1_000_000,
         dtype: torch.dtype = torch.float32,
     ) -> None:
         if not isinstance(geometry, Parallel3D | Cone3D):
@@ -288,31 +289,12 @@ class MeshProjector:
                 ang_of = torch.arange(n_ang, device=dev).repeat_interleave(n_faces)
                 face_of = torch.arange(n_faces, device=dev).repeat(n_ang)
                 sgn = torch.sign(frame.area2.reshape(-1))
-                face_edges = topology.face_edges.repeat(n_ang, 1)
                 edge_sign = topology.face_edge_sign.repeat(n_ang, 1)
             else:
                 ang_of = torch.div(fa_all, n_faces, rounding_mode="floor")
                 face_of = fa_all - ang_of * n_faces
                 sgn = torch.sign(frame.area2.reshape(-1).index_select(0, fa_all))
-                face_edges = topology.face_edges.index_select(0, face_of)
                 edge_sign = topology.face_edge_sign.index_select(0, face_of)
-            # Edge-function coefficients once per (angle, edge): E(p) = c*ey - r*ex + k.
-            lo_end = pix_d.index_select(1, topology.edges[:, 0])
-            hi_end = pix_d.index_select(1, topology.edges[:, 1])
-            ex = hi_end[..., 0] - lo_end[..., 0]
-            ey = hi_end[..., 1] - lo_end[..., 1]
-            ek = lo_end[..., 1] * ex - lo_end[..., 0] * ey  # y_lo * ex - x_lo * ey
-            table = torch.stack([ey, -ex, ek], dim=-1).reshape(-1, 3)  # (a * E, 3)
-            n_edges = topology.edges.shape[0]
-            edge_id = ang_of[:, None] * n_edges + face_edges
-            # Inside means f > 0 with f = -sign(area) * sigma * E; the negation is exact in
-            # floating point, so the two faces of a shared edge see f and -f bit for bit.
-            s = -sgn[:, None] * edge_sign.to(sgn.dtype)
-            coefs = table.index_select(0, edge_id.reshape(-1)).reshape(-1, 3, 3) * s[..., None]
-            # Top-left rule: an edge owns its boundary pixels when its inward normal
-            # grad f = (coefs[..., 0], coefs[..., 1]) points to +col, or exactly along +row.
-            gx, gy = coefs[..., 0], coefs[..., 1]
-            owns = ((gx > 0) | ((gx == 0) & (gy > 0))).to(self.dtype)
             width = torch.where(frame.count > 0, frame.width, 0).reshape(-1)
             c0, r0, width, height = (
                 t if dense else t.index_select(0, fa_all)
@@ -323,14 +305,34 @@ class MeshProjector:
                     frame.height.reshape(-1),
                 )
             )
-            pack = torch.cat(
-                [
-                    torch.stack([c0, r0, width.to(self.dtype), height.to(self.dtype)], dim=1),
-                    coefs.reshape(-1, 9),
-                    owns,
-                ],
-                dim=1,
-            )
+            # Edge functions E(p) = c*ey - r*ex + k of each face edge, computed from the edge's
+            # endpoints in canonical (lo -> hi vertex index) order, so both faces of an edge get
+            # the same bits. Inside means f > 0 with f = -sign(area) * sigma * E; the negation is
+            # exact in floating point, so the two faces see f and -f bit for bit.
+            tri_fd = tri.detach().reshape(-1, 3, 2)
+            if not dense:
+                tri_fd = tri_fd.index_select(0, fa_all)
+            x, y = tri_fd[..., 0], tri_fd[..., 1]
+            nxt = torch.tensor([1, 2, 0], device=dev)
+            xn, yn = x.index_select(1, nxt), y.index_select(1, nxt)
+            forward_edge = edge_sign > 0
+            x_lo, x_hi = torch.where(forward_edge, x, xn), torch.where(forward_edge, xn, x)
+            y_lo, y_hi = torch.where(forward_edge, y, yn), torch.where(forward_edge, yn, y)
+            ex, ey = x_hi - x_lo, y_hi - y_lo
+            ek = y_lo * ex - x_lo * ey
+            s = -sgn[:, None] * edge_sign.to(sgn.dtype)
+            n_fa = x.shape[0]
+            pack = torch.empty(n_fa, 16, dtype=self.dtype, device=dev)
+            pack[:, 0], pack[:, 1] = c0, r0
+            pack[:, 2], pack[:, 3] = width, height
+            g = pack[:, 4:13].unflatten(1, (3, 3))
+            g[..., 0] = s * ey
+            g[..., 1] = -(s * ex)
+            g[..., 2] = s * ek
+            # Top-left rule: an edge owns its boundary pixels when its inward normal
+            # grad f = (g0, g1) points to +col, or exactly along +row.
+            g0, g1 = g[..., 0], g[..., 1]
+            pack[:, 13:16] = (g0 > 0) | ((g0 == 0) & (g1 > 0))
             base = ang_of * ppa + r0.long() * self.cols + c0.long()
             keep_fa, keep_off, pixel = _enumerate_inside(pack, width, height, base, self.cols)
             cov = torch.zeros(n_ang * ppa, dtype=torch.int32, device=dev)
@@ -421,6 +423,13 @@ _SIDE_BUCKETS = (
 )
 
 
+@functools.cache
+def _bucket_lookup(device: torch.device) -> torch.Tensor:
+    """Index of the smallest bucket >= side, for every side 0..max bucket."""
+    buckets = torch.tensor(_SIDE_BUCKETS)
+    return torch.searchsorted(buckets, torch.arange(_SIDE_BUCKETS[-1] + 1)).to(device)
+
+
 def _enumerate_inside(
     pack: torch.Tensor, width: torch.Tensor, height: torch.Tensor, base: torch.Tensor, cols: int
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -431,10 +440,10 @@ def _enumerate_inside(
     ``base`` is the flat output index of each box's corner (c0, r0).
     """
     dev, dtype = pack.device, pack.dtype
-    buckets = torch.tensor(_SIDE_BUCKETS, device=dev, dtype=torch.int32)
     nb = len(_SIDE_BUCKETS)
-    bi = torch.searchsorted(buckets, width.clamp(max=_SIDE_BUCKETS[-1]))
-    bj = torch.searchsorted(buckets, height.clamp(max=_SIDE_BUCKETS[-1]))
+    lookup = _bucket_lookup(dev)
+    bi = lookup[width.clamp(max=_SIDE_BUCKETS[-1]).long()]
+    bj = lookup[height.clamp(max=_SIDE_BUCKETS[-1]).long()]
     key = bi * nb + bj
     present = torch.nonzero(torch.bincount(key, minlength=nb * nb)).squeeze(1).tolist()
     fa_parts: list[torch.Tensor] = []

@@ -62,7 +62,7 @@ class ShapeOptions:
     target_faces: int = 20000  # after the first remesh (the paper's final meshes: 18-21k)
     estimate_attenuation: bool = True
     attenuations: tuple[float, ...] | None = None  # initial mu per label >= 1 (geometry units)
-    max_candidates: int = 4_000_000
+    max_candidates: int = 1_000_000
 
 
 @dataclass
@@ -262,6 +262,7 @@ def reconstruct_shape(
             "lr": current_lr,
             "seconds_forward": t1 - t0,
             "seconds_backward": t2 - t1,
+            "seconds_iteration": time.perf_counter() - t0,
         }
         for k, m in enumerate(mu_free.detach().cpu().tolist(), start=1):
             rec[f"mu_{k}"] = m / scale

@@ -1,0 +1,317 @@
+"""Shape from projections beside SIRT and TV (+ marching cubes / thresholding), measured in the same run.
+
+Run from the repository root: ``python -m benchmarks.bench_shape3d [--quick]``. Prints three
+tables and writes ``benchmarks/results/shape3d.json``.
+
+- Single objects (paper B §5.1): five watertight meshes of ours (star, blob_a, blob_b, ring_a,
+  ring_b; attenuation 1 per normalised unit), parallel beam, 30 angles over [0, 180), detector
+  N x N (192 full, 64 with --quick) covering (-1, 1) of the normalised domain. Data: exact ray
+  casting with 3 x 3 rays per pixel (``raycast.py``), never our projector; relative Gaussian
+  noise eta = ||e|| / ||p||. Reported: residual projection error ||p_hat - p|| / ||p|| against
+  the noise-free data (p_hat of the meshes by the same supersampled ray casting; of the SIRT/TV
+  volumes by the voxel projector), and the mean surface distance (symmetric, in detector
+  pixels) to the true mesh, for ours and for marching-cubes isosurfaces (level mu / 2) of SIRT
+  (100 iterations) and TV (PDHG, 200 iterations, lambda = 1.6 sqrt(angles) max(eta, 0.005)
+  rms(y) times the best of {0.3, 1, 3} by residual, i.e. tuned on the truth, as in the paper).
+- Core-shell (paper B §5.2, Table 2): a rounded-cube core (mu 2.5) in a bipyramid-like shell
+  (mu 1), tilt +-72 and +-18 degrees in 3 degree steps, eta 0.05; core and shell volumes of ours
+  against SIRT / TV thresholded at the midpoints between the true attenuations.
+- Speed: the reconstruction loop on a ~20k-face mesh, 30 angles, 192^2 (both modes): median
+  per-iteration forward and backward, wall and process CPU time, extrapolated to 500 iterations.
+- Ours also with the "large steps" optimiser (Nicolet et al. 2021) on the eta = 0.4 cases.
+Threads: torch on ``--threads`` (default 1: this 2-core machine is shared; oversubscribed torch
+threads slow small ops down by large factors).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+from scipy.spatial import cKDTree
+from skimage.measure import marching_cubes
+
+from algorithms.geometry import Parallel3D, VolumeGrid
+from algorithms.operators.projector import make_projector
+from algorithms.recon import sirt, tv
+from algorithms.shape3d.mesh import MeshPart
+from algorithms.shape3d.phantoms import CORE_SHELL_ATTENUATIONS, SINGLE_OBJECTS, blob_a, core_shell
+from algorithms.shape3d.raycast import raycast_mesh
+from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape
+
+RESULTS = Path(__file__).resolve().parent / "results" / "shape3d.json"
+TV_GAIN = 1.6
+TV_ITERATIONS = 200
+
+
+def geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
+    return Parallel3D(
+        angles=tuple(np.deg2rad(angles_deg)),
+        volume=VolumeGrid(shape=(n, n, n), voxel_size=(2.0 / n,) * 3),
+        det_rows=n,
+        det_cols=n,
+        det_spacing=(2.0 / n, 2.0 / n),
+        units="px",
+    )
+
+
+def noisy(clean: np.ndarray, eta: float, seed: int) -> np.ndarray:
+    if eta == 0:
+        return clean.astype(np.float32)
+    e = np.random.default_rng(seed).standard_normal(clean.shape)
+    return (clean + eta * e * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+
+
+def project_parts(parts: list[MeshPart], mu: dict[int, float], geo: Parallel3D) -> np.ndarray:
+    out = np.zeros(geo.data_shape)
+    for p in parts:
+        out += raycast_mesh(p.vertices, p.faces, mu[p.inside] - mu.get(p.outside, 0.0), geo, 3)
+    return out
+
+
+def rel(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+def surface_distance(va, fa, vb, fb, pixel: float, samples: int = 200_000) -> float:  # noqa: ANN001
+    """Symmetric mean distance between two surfaces (dense samples, nearest neighbours), in pixels."""
+    a = trimesh.Trimesh(va, fa, process=False).sample(samples, seed=1)
+    b = trimesh.Trimesh(vb, fb, process=False).sample(samples, seed=2)
+    da = cKDTree(b).query(a[: samples // 5])[0].mean()
+    db = cKDTree(a).query(b[: samples // 5])[0].mean()
+    return float(0.5 * (da + db) / pixel)
+
+
+def isosurface(volume: np.ndarray, level: float, grid: VolumeGrid) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes in world coordinates (contract §1 frame)."""
+    if volume.max() <= level:
+        return np.zeros((3, 3)), np.array([[0, 1, 2]])
+    verts, faces, _, _ = marching_cubes(volume, level)
+    nz, ny, nx = grid.shape
+    vz, vy, vx = grid.voxel_size
+    world = np.stack(
+        [
+            (verts[:, 2] - (nx - 1) / 2) * vx,
+            -(verts[:, 1] - (ny - 1) / 2) * vy,
+            (verts[:, 0] - (nz - 1) / 2) * vz,
+        ],
+        axis=1,
+    )
+    return world, faces
+
+
+def voxel_methods(geo: Parallel3D, y: np.ndarray, clean: np.ndarray, eta: float) -> dict[str, Any]:
+    """SIRT and TV (best of three weights by residual to the clean data) on the volume grid."""
+    op = make_projector(geo)
+    yt = torch.as_tensor(y)
+    out: dict[str, Any] = {}
+    t0 = time.perf_counter()
+    x_sirt = sirt(op, yt, iterations=100).image
+    out["sirt"] = {"image": x_sirt.numpy(), "seconds": time.perf_counter() - t0}
+    rms = float(np.sqrt(np.mean(y.astype(np.float64) ** 2)))
+    base = TV_GAIN * np.sqrt(geo.num_angles) * max(eta, 0.005) * rms
+    best = None
+    for factor in (0.3, 1.0, 3.0):
+        t0 = time.perf_counter()
+        x = tv(op, yt, lam=base * factor, iterations=TV_ITERATIONS).image
+        secs = time.perf_counter() - t0
+        r = rel(op.forward(x).numpy(), clean)
+        if best is None or r < best[0]:
+            best = (r, x.numpy(), factor, secs)
+    assert best is not None
+    out["tv"] = {"image": best[1], "seconds": best[3], "lambda_factor": best[2]}
+    for k in ("sirt", "tv"):
+        out[k]["residual"] = rel(op.forward(torch.as_tensor(out[k]["image"])).numpy(), clean)
+    return out
+
+
+def shape_options(quick: bool, optimizer: str, template: str, nested: bool = False) -> ShapeOptions:
+    if quick:
+        return ShapeOptions(
+            template=template,  # type: ignore[arg-type]
+            iterations=150 if not nested else 200,
+            lr_halve_at=120 if not nested else 160,
+            remesh_at=(40, 80, 110),
+            target_faces=4000,
+            optimizer=optimizer,  # type: ignore[arg-type]
+            edge=4.0 if not nested else 1.0,
+        )
+    return ShapeOptions(template=template, optimizer=optimizer, edge=4.0 if not nested else 1.0)  # type: ignore[arg-type]
+
+
+def single_objects(quick: bool, noises: list[float]) -> list[dict[str, Any]]:
+    n = 64 if quick else 192
+    geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
+    pixel = 2.0 / n
+    rows = []
+    for name, (make, tmpl) in SINGLE_OBJECTS.items():
+        obj = make()
+        clean = raycast_mesh(obj.vertices, obj.faces, 1.0, geo, supersample=3)
+        for eta in noises:
+            y = noisy(clean, eta, seed=hash(name) % 1000)
+            row: dict[str, Any] = {"object": name, "noise": eta, "faces_true": len(obj.faces)}
+            vox = voxel_methods(geo, y, clean, eta)
+            for k in ("sirt", "tv"):
+                v, f = isosurface(vox[k]["image"], 0.5, geo.volume)
+                row[f"{k}_residual"] = vox[k]["residual"]
+                row[f"{k}_surface_px"] = surface_distance(v, f, obj.vertices, obj.faces, pixel)
+                row[f"{k}_seconds"] = vox[k]["seconds"]
+            row["tv_lambda_factor"] = vox["tv"]["lambda_factor"]
+            optimizers = ["adam", "largesteps"] if eta == max(noises) else ["adam"]
+            for optname in optimizers:
+                t0 = time.perf_counter()
+                res = reconstruct_shape(y, geo, shape_options(quick, optname, tmpl))
+                secs = time.perf_counter() - t0
+                tag = "ours" if optname == "adam" else "ours_largesteps"
+                p = res.parts[0]
+                row[f"{tag}_residual"] = rel(project_parts(res.parts, res.attenuations, geo), clean)
+                row[f"{tag}_surface_px"] = surface_distance(
+                    p.vertices, p.faces, obj.vertices, obj.faces, pixel
+                )
+                row[f"{tag}_mu"] = res.attenuations[1]
+                row[f"{tag}_faces"] = len(p.faces)
+                row[f"{tag}_broken_final"] = res.broken_pixels
+                row[f"{tag}_seconds"] = secs
+            row["ratio_residual_ours_tv"] = row["ours_residual"] / row["tv_residual"]
+            rows.append(row)
+            print(_fmt_single(row), flush=True)
+    return rows
+
+
+def _fmt_single(r: dict[str, Any]) -> str:
+    ls = (
+        f" | LS {r['ours_largesteps_residual']:.4f} {r['ours_largesteps_surface_px']:.2f}px"
+        if "ours_largesteps_residual" in r
+        else ""
+    )
+    return (
+        f"{r['object']:7s} eta {r['noise']:.1f} | residual SIRT {r['sirt_residual']:.4f} TV "
+        f"{r['tv_residual']:.4f} ours {r['ours_residual']:.4f} (ours/TV {r['ratio_residual_ours_tv']:.2f})"
+        f" | surface SIRT {r['sirt_surface_px']:.2f} TV {r['tv_surface_px']:.2f} ours "
+        f"{r['ours_surface_px']:.2f} px | {r['ours_seconds']:.0f} s{ls}"
+    )
+
+
+def threshold_volumes(image: np.ndarray, voxel: float) -> dict[int, float]:
+    mu1, mu2 = CORE_SHELL_ATTENUATIONS[1], CORE_SHELL_ATTENUATIONS[2]
+    outer = image > 0.5 * mu1
+    core = image > 0.5 * (mu1 + mu2)
+    return {1: float((outer & ~core).sum() * voxel), 2: float(core.sum() * voxel)}
+
+
+def core_shell_case(quick: bool) -> list[dict[str, Any]]:
+    n = 64 if quick else 128
+    parts = core_shell()
+    truth = {1: parts[0].volume - parts[1].volume, 2: parts[1].volume}
+    rows = []
+    for tilt in (72, 18):
+        geo = geometry(n, np.arange(-tilt, tilt + 0.1, 3.0))
+        clean = project_parts(parts, {0: 0.0, **CORE_SHELL_ATTENUATIONS}, geo)
+        y = noisy(clean, 0.05, seed=tilt)
+        vox = voxel_methods(geo, y, clean, 0.05)
+        voxel = float(np.prod(geo.volume.voxel_size))
+        row: dict[str, Any] = {"tilt": tilt, "angles": geo.num_angles, "truth": truth}
+        for k in ("sirt", "tv"):
+            row[k] = threshold_volumes(vox[k]["image"], voxel)
+        for optname in ("adam", "largesteps"):
+            t0 = time.perf_counter()
+            res = reconstruct_shape(y, geo, shape_options(quick, optname, "nested", nested=True))
+            tag = "ours" if optname == "adam" else "ours_largesteps"
+            row[tag] = res.volumes()
+            row[f"{tag}_mu"] = res.attenuations
+            row[f"{tag}_seconds"] = time.perf_counter() - t0
+            checks = [e for e in res.events if e["event"] == "nesting_check"]
+            row[f"{tag}_nesting_ok"] = bool(checks and checks[-1]["ok"])
+        for k in ("sirt", "tv", "ours", "ours_largesteps"):
+            row[f"{k}_error"] = {lab: abs(row[k][lab] - truth[lab]) / truth[lab] for lab in (1, 2)}
+        rows.append(row)
+        print(
+            f"core-shell +-{tilt}: truth core {truth[2]:.4f} shell {truth[1]:.4f} | "
+            + " | ".join(
+                f"{k} core {row[k][2]:.4f} ({100 * row[k + '_error'][2]:.1f}%) shell {row[k][1]:.4f} "
+                f"({100 * row[k + '_error'][1]:.1f}%)"
+                for k in ("sirt", "tv", "ours", "ours_largesteps")
+            ),
+            flush=True,
+        )
+    return rows
+
+
+def speed(iterations: int) -> dict[str, Any]:
+    """Per-iteration forward/backward of the fit loop at ~20k faces, 30 angles, 192^2."""
+    n = 192
+    geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
+    obj = blob_a(5)  # 20480 faces
+    y = raycast_mesh(obj.vertices, obj.faces, 1.0, geo, supersample=1).astype(np.float32)
+    start = MeshPart(obj.vertices * 0.97, obj.faces, inside=1)
+    opt = ShapeOptions(
+        iterations=iterations, remesh_at=(), estimate_attenuation=False, attenuations=(1.0,)
+    )
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    res = reconstruct_shape(y, geo, opt, initial_parts=[start])
+    wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    recs = res.convergence[1:]  # the first iteration carries one-off costs
+    fwd = statistics.median(r["seconds_forward"] for r in recs)
+    bwd = statistics.median(r["seconds_backward"] for r in recs)
+    per_iter = statistics.median(r["seconds_iteration"] for r in recs)
+    return {
+        "faces": len(obj.faces),
+        "angles": 30,
+        "detector": [n, n],
+        "iterations_timed": iterations,
+        "forward_s_median": fwd,
+        "backward_s_median": bwd,
+        "wall_s_per_iteration": per_iter,
+        "cpu_s_per_iteration": cpu / iterations,
+        "wall_s_total_including_first": wall,
+        "extrapolated_500_iterations_s": 500 * per_iter,
+        "extrapolated_500_iterations_cpu_s": 500 * cpu / iterations,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="64^2, fewer iterations and noise levels")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--skip", nargs="*", default=[], choices=["single", "coreshell", "speed"])
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    results: dict[str, Any] = {
+        "quick": args.quick,
+        "machine": platform.processor() or platform.machine(),
+        "threads": args.threads,
+    }
+    if "speed" not in args.skip:
+        results["speed"] = speed(10 if args.quick else 30)
+        s = results["speed"]
+        print(
+            f"speed ({s['faces']} faces, 30 angles, 192^2, {s['threads']} thread): forward "
+            f"{s['forward_s_median']:.3f} s, backward {s['backward_s_median']:.3f} s, "
+            f"{s['wall_s_per_iteration']:.3f} s/iteration wall ({s['cpu_s_per_iteration']:.3f} s CPU) -> "
+            f"500 iterations {s['extrapolated_500_iterations_s']:.0f} s (paper: 720-817 s, Titan X)",
+            flush=True,
+        )
+    if "single" not in args.skip:
+        noises = [0.0, 0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4]
+        results["single"] = single_objects(args.quick, noises)
+    if "coreshell" not in args.skip:
+        results["core_shell"] = core_shell_case(args.quick)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=1, default=float))
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

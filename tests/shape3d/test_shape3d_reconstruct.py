@@ -1,0 +1,169 @@
+"""Surface fitting: regularisers, large-steps solve, single and nested fits, remeshing, the pipeline."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from algorithms.geometry import Parallel3D, VolumeGrid
+from algorithms.shape3d.largesteps import SmoothingSystem
+from algorithms.shape3d.losses import (
+    MeshStructure,
+    edge_term,
+    flatten_term,
+    laplacian_term,
+    nesting_violations,
+)
+from algorithms.shape3d.mesh import MeshPart, icosphere, is_closed_manifold, mesh_volume, remesh
+from algorithms.shape3d.phantoms import core_shell
+from algorithms.shape3d.raycast import raycast_mesh
+from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape, relative_volume_error
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    # The fits are many small ops: on a shared machine, extra threads only oversubscribe it.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
+    return Parallel3D(
+        angles=tuple(np.deg2rad(angles_deg)),
+        volume=VolumeGrid(shape=(n, n, n), voxel_size=(2.0 / n,) * 3),
+        det_rows=n,
+        det_cols=n,
+        det_spacing=(2.0 / n, 2.0 / n),
+    )
+
+
+def test_regularisers_measure_what_they_claim():
+    v, f = icosphere(0.5, 2)
+    x = torch.tensor(v)
+    s = MeshStructure.build(torch.tensor(f), len(v))
+    lengths = (x[s.edges[:, 0]] - x[s.edges[:, 1]]).norm(dim=1)
+    assert float(edge_term(x, s)) == pytest.approx(0.5 * float(lengths.square().mean()))
+    spiky = x.clone()
+    spiky[0] *= 1.8
+    assert float(laplacian_term(spiky, s)) > 2 * float(laplacian_term(x, s))
+    assert float(flatten_term(spiky, s)) > 2 * float(flatten_term(x, s))
+    with pytest.raises(ValueError, match="closed manifold"):
+        MeshStructure.build(torch.tensor(f[1:]), len(v))
+
+
+def test_large_steps_solve_inverts_the_smoothing_matrix_and_is_differentiable():
+    v, f = icosphere(0.5, 1)
+    s = MeshStructure.build(torch.tensor(f), len(v))
+    system = SmoothingSystem(s.edges.numpy(), len(v), lam=5.0)
+    x = torch.tensor(v)
+    torch.testing.assert_close(system.solve(system.to_u(x)), x)
+    u = torch.randn(len(v), 3, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda uu: system.solve(uu).sin().sum(), (u,))
+
+
+def test_remesh_keeps_a_closed_mesh_and_its_volume():
+    v, f = icosphere(0.5, 3)
+    nv, nf, ok = remesh(v, f, 3000)
+    assert ok and is_closed_manifold(nf)
+    assert 2000 < len(nf) < 4000
+    assert mesh_volume(nv, nf) == pytest.approx(mesh_volume(v, f), rel=0.03)
+
+
+def test_sphere_template_fits_an_ellipsoid_and_its_attenuation():
+    geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
+    v, f = icosphere(1.0, 4)
+    v = v * np.array([0.6, 0.45, 0.5])
+    data = raycast_mesh(v, f, 1.5, geo, supersample=2)
+    opt = ShapeOptions(iterations=60, remesh_at=(), learning_rate=0.02, lr_halve_at=50, edge=1.0)
+    res = reconstruct_shape(data, geo, opt)
+    rec = res.convergence
+    assert rec[-1]["residual"] < 0.3 * rec[0]["residual"]
+    assert relative_volume_error(res.volumes()[1], mesh_volume(v, f)) < 0.08
+    assert res.attenuations[1] == pytest.approx(1.5, rel=0.1)
+    assert res.broken_pixels == 0
+
+
+@pytest.mark.slow
+def test_nested_template_recovers_core_and_shell_volumes_at_limited_tilt():
+    parts = core_shell(3)
+    geo = _geometry(32, np.arange(-72, 73, 6.0))
+    data = sum(
+        raycast_mesh(p.vertices, p.faces, {1: 1.0, 2: 1.5}[p.inside], geo, supersample=2)
+        for p in parts
+    )
+    opt = ShapeOptions(template="nested", iterations=100, remesh_at=(), edge=1.0)
+    res = reconstruct_shape(data, geo, opt)
+    shell_true = parts[0].volume - parts[1].volume
+    vols = res.volumes()
+    # a smoke test of the nested machinery at 32^2 and 100 iterations (accuracy: the benchmark)
+    assert relative_volume_error(vols[1], shell_true) < 0.3
+    assert relative_volume_error(vols[2], parts[1].volume) < 0.3
+    checks = [e for e in res.events if e["event"] == "nesting_check"]
+    assert checks and checks[-1]["ok"]
+
+
+def test_nesting_check_flags_an_escaping_inner_part():
+    vo, fo = icosphere(0.5, 2)
+    vi, fi = icosphere(0.25, 2)
+    assert nesting_violations((vi, fi), (vo, fo)) == {
+        "inner_vertices_outside": 0,
+        "outer_vertices_inside": 0,
+    }
+    moved = vi + np.array([0.4, 0.0, 0.0])
+    assert nesting_violations((moved, fi), (vo, fo))["inner_vertices_outside"] > 0
+
+
+def test_cli_reconstruct_writes_mesh_volumes_and_convergence(tmp_path):
+    from service.cli import main
+
+    data = tmp_path / "blob.h5"
+    assert (
+        main(
+            [
+                "simulate", "mesh-blob_a", "--type", "parallel3d", "--angles", "8",
+                "--size", "16", "-o", str(data),
+            ]
+        )
+        == 0
+    )  # fmt: skip
+    out = tmp_path / "out"
+    code = main(
+        [
+            "reconstruct", str(data), "--algorithm", "shape3d", "--param", "iterations=12",
+            "--param", "remesh_at=[6]", "--param", "target_faces=600",
+            "--param", "voxelize=true", "-o", str(out),
+        ]
+    )  # fmt: skip
+    assert code == 0
+    result = json.loads((out / "result.json").read_text())
+    assert result["volumes"]["1"] > 0 and result["faces"]["1"] > 100
+    conv = json.loads((out / "convergence.json").read_text())
+    assert len(conv["records"]) == 12 and "broken" in conv["records"][0]
+    import trimesh
+
+    scene = trimesh.load(out / "mesh.glb")
+    assert len(scene.geometry) == 1
+    import h5py
+
+    with h5py.File(out / "segmentation.h5") as h:
+        assert h["labels"][()].max() == 1
+
+
+def test_mesh_part_volume_of_nested_materials():
+    from algorithms.shape3d.reconstruct import ShapeResult
+
+    vo, fo = icosphere(0.5, 3)
+    vi, fi = icosphere(0.25, 3)
+    res = ShapeResult(
+        parts=[MeshPart(vo, fo, 1, 0), MeshPart(vi, fi, 2, 1)],
+        attenuations={1: 1, 2: 2},
+        convergence=[],
+    )
+    vols = res.volumes()
+    assert vols[2] == pytest.approx(mesh_volume(vi, fi))
+    assert vols[1] == pytest.approx(mesh_volume(vo, fo) - mesh_volume(vi, fi))
