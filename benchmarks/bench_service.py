@@ -386,6 +386,10 @@ def main() -> None:
             n_proj = max(1, int(upload_gb * 1e9 / (rows_per_proj * 512 * 4)))
             big = write_dx(root / "big.h5", (n_proj, rows_per_proj, 512))
             result["upload"] = bench_upload(local, big)
+            print(
+                json.dumps({k: result[k] for k in ("latency_local", "get_load", "upload")}),
+                flush=True,
+            )
             big.unlink()
         finally:
             local.stop()

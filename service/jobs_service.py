@@ -21,7 +21,7 @@ from workers.store import JobRow, Store, as_utc, new_id
 def job_public(row: JobRow, storage: Storage) -> JobPublic:
     links = []
     if row.state == "succeeded":
-        for art in storage.artifacts(row.id):
+        for art in artifact_listing(row, storage):
             links.append(
                 ArtifactLink(name=art["name"], href=f"/v1/jobs/{row.id}/artifacts/{art['name']}")
             )
@@ -44,6 +44,13 @@ def job_public(row: JobRow, storage: Storage) -> JobPublic:
         slabs=row.slabs_total,
         expires=as_utc(row.expires),
     )
+
+
+def artifact_listing(row: JobRow, storage: Storage) -> list[dict[str, Any]]:
+    """The worker's listing (no filesystem access per GET), else a fresh one."""
+    if row.state != "succeeded":
+        return []
+    return row.artifacts if row.artifacts is not None else storage.artifacts(row.id)
 
 
 def _iteration_limits(params: dict[str, Any], limit: int) -> None:

@@ -13,6 +13,7 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import (
@@ -36,6 +37,7 @@ from sqlalchemy import (
     text,
     update,
 )
+from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 ACTIVE_STATES = ("queued", "running", "cancelling")
@@ -61,7 +63,11 @@ def new_id(prefix: str) -> str:
 
 
 class Base(DeclarativeBase):
-    type_annotation_map = {dict[str, Any]: JSON, datetime: DateTime(timezone=True)}
+    type_annotation_map = {
+        dict[str, Any]: JSON,
+        list[dict[str, Any]]: JSON,
+        datetime: DateTime(timezone=True),
+    }
 
 
 class DatasetRow(Base):
@@ -99,6 +105,8 @@ class JobRow(Base):
     progress: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     error: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     summary: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # The artifact listing (name, media_type, size, sha256), computed by the worker at the end.
+    artifacts: Mapped[list[dict[str, Any]] | None] = mapped_column(JSON, nullable=True)
     webhook_url: Mapped[str | None] = mapped_column(Text, nullable=True)
     lease_owner: Mapped[str | None] = mapped_column(String(200), nullable=True)
     lease_expires: Mapped[datetime | None] = mapped_column(nullable=True)
@@ -170,6 +178,9 @@ def get_engine(url: str) -> Engine:
         engine = _ENGINES.get(url)
         if engine is None:
             if url.startswith("sqlite"):
+                database = make_url(url).database
+                if database and database != ":memory:":
+                    Path(database).parent.mkdir(parents=True, exist_ok=True)
                 engine = create_engine(
                     url, connect_args={"timeout": 30, "check_same_thread": False}
                 )
@@ -409,6 +420,7 @@ class Store:
         progress: dict[str, Any] | None = None,
         retention_days: float = 0.0,
         count_run: bool = False,
+        artifacts: list[dict[str, Any]] | None = None,
     ) -> bool:
         """Record a final state once (only from a non-final state, and only by the lease owner)."""
         now = utcnow()
@@ -422,6 +434,7 @@ class Store:
             row.finished = now
             row.error = error
             row.summary = summary
+            row.artifacts = artifacts
             row.lease_owner = None
             if progress is not None:
                 row.progress = progress
@@ -452,12 +465,20 @@ class Store:
                 row.state = "cancelling"
                 row.cancel_requested = True
                 s.add(EventRow(job_id=job_id, kind="state", data={"state": "cancelling"}))
+            still_running = False
             for child in s.scalars(select(JobRow).where(JobRow.parent_id == job_id)):
                 if child.state == "queued":
                     child.state = "cancelled"
                     child.finished = utcnow()
-                elif child.state == "running":
+                elif child.state in ("running", "cancelling"):
                     child.cancel_requested = True
+                    still_running = True
+            if row.slabs_total and row.state == "cancelling" and not still_running:
+                # No slab is running to report the cancel: the parent ends here.
+                row.state = "cancelled"
+                row.finished = utcnow()
+                row.error = {"type": "cancelled", "message": "cancel requested"}
+                s.add(EventRow(job_id=job_id, kind="state", data={"state": "cancelled"}))
             return row
 
     def requeue(self, job_id: str, reason: str, only_expired: bool = True) -> bool:

@@ -26,6 +26,7 @@ def prune_expired(store: Store, storage: Storage) -> int:
             job = s.get(JobRow, row.id)
             if job is not None:
                 job.expires = None
+                job.artifacts = []
                 job.summary = dict(job.summary or {}, artifacts_pruned=utcnow().isoformat())
         pruned += 1
     return pruned

@@ -187,6 +187,7 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         heartbeat.stopped.set()
     if state != "succeeded":
         shutil.rmtree(outdir, ignore_errors=True)
+    listing = storage.artifacts(job_id) if state == "succeeded" and not row.parent_id else None
     final_progress = dict(progress.last or row.progress or {})
     if state == "succeeded":
         final_progress.update(fraction=1.0)
@@ -199,6 +200,7 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         progress=final_progress,
         retention_days=settings.retention_days if not row.parent_id else 0.0,
         count_run=state == "succeeded",
+        artifacts=listing,
     )
     if recorded:
         if row.parent_id:
@@ -292,6 +294,7 @@ def _slab_finished(
         },
         retention_days=settings.retention_days,
         count_run=final == "succeeded",
+        artifacts=storage.artifacts(parent_id) if final == "succeeded" else None,
     )
     _after_final(store, storage, settings, parent_id)
 

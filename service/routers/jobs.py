@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from service.auth import Principal, Reader, Submitter
 from service.deps import ExecutorDep, StorageDep, StoreDep
 from service.errors import Problem
-from service.jobs_service import job_public, submit_job
+from service.jobs_service import artifact_listing, job_public, submit_job
 from service.schemas import ArtifactList, ArtifactPublic, JobCreate, JobList, JobPublic
 from service.settings import SettingsDep
 from workers.jobs import JobState
@@ -174,12 +174,10 @@ def list_artifacts(
     job_id: str, principal: Reader, store: StoreDep, storage: StorageDep
 ) -> ArtifactList:
     row = _owned(store, job_id, principal)
-    if row.state != "succeeded":
-        return ArtifactList(items=[])
     return ArtifactList(
         items=[
             ArtifactPublic(**a, href=f"/v1/jobs/{job_id}/artifacts/{a['name']}")
-            for a in storage.artifacts(job_id)
+            for a in artifact_listing(row, storage)
         ]
     )
 

@@ -331,3 +331,38 @@ def test_reference_ids_resolve_to_artifacts(
         _check_references(
             {"calibration": job["id"]}, Principal("other", frozenset({"read"})), store
         )
+
+
+def test_cancel_slab_parent_with_no_running_slab_ends_cancelled(settings: Settings) -> None:
+    from workers.store import JobRow, Store, new_id
+
+    store = Store(settings.store_url)
+    parent = JobRow(
+        id=new_id("job"),
+        algorithm="sleep",
+        algorithm_version="1",
+        params={},
+        progress={},
+        slabs_total=2,
+    )
+    store.add_job(parent)
+    store.set_parent_running(parent.id)
+    children = [
+        JobRow(
+            id=new_id("slab"),
+            algorithm="sleep",
+            algorithm_version="1",
+            params={},
+            progress={},
+            parent_id=parent.id,
+            rows_lo=lo,
+            rows_hi=lo + 1,
+        )
+        for lo in (0, 1)
+    ]
+    for child in children:
+        store.add_job(child)
+    store.finish(children[0].id, "succeeded")
+    store.request_cancel(parent.id)
+    assert store.get_job(parent.id).state == "cancelled"  # type: ignore[union-attr]
+    assert store.get_job(children[1].id).state == "cancelled"  # type: ignore[union-attr]
