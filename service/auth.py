@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -39,7 +39,7 @@ def new_key() -> tuple[str, str]:
     return key, hash_key(key)
 
 
-def authenticate(request: Request, settings: SettingsDep) -> Principal:
+async def authenticate(request: Request, settings: SettingsDep) -> Principal:
     """No keys configured (loopback only) = everyone is admin; otherwise a valid Bearer key."""
     if not settings.api_keys:
         return Principal("local", ALL_SCOPES)
@@ -56,10 +56,10 @@ def authenticate(request: Request, settings: SettingsDep) -> Principal:
     raise Problem(401, "unknown API key", headers={"WWW-Authenticate": "Bearer"})
 
 
-def require(scope: str) -> Callable[..., Principal]:
+def require(scope: str) -> Callable[..., Awaitable[Principal]]:
     """A dependency that needs ``scope`` (admin implies every scope)."""
 
-    def dependency(principal: Annotated[Principal, Depends(authenticate)]) -> Principal:
+    async def dependency(principal: Annotated[Principal, Depends(authenticate)]) -> Principal:
         if scope not in principal.scopes and not principal.is_admin:
             raise Problem(403, f"this API key lacks the {scope!r} scope")
         return principal

@@ -11,7 +11,7 @@ from workers.settings import ApiKeySpec, Settings
 __all__ = ["ApiKeySpec", "Settings", "SettingsDep", "get_settings"]
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     """The settings the app was created with (tests build apps with their own)."""
     return request.app.state.settings
 
