@@ -17,7 +17,7 @@ long run that is stopped keeps what it measured).
   reach the target (PSNR >= TV + 1 dB and SSIM >= 0.93).
 - Tables 2-3 (noise-free data, fine-structure phantom): width 32-512 at N = 256 and N = 64-1024 at
   width 128, B = 512 mid-point samples (the paper's forward model); time per iteration is the
-  median of 5 timed iterations after 2 warm-up ones, eager and compiled; quality after a short fit
+  median of 3 timed iterations after a warm-up one (eager; compiled with --ablation-compiled); quality after a short fit
   (``--ablation-iterations``, lr 1e-3 cosine) since 4500 iterations per row do not fit this CPU.
 - Times are medians on ``--threads`` torch threads (default 1: on this shared 2-core machine two
   threads oversubscribe); ratios are to SIRT measured in the same run.
@@ -152,9 +152,10 @@ def time_to_target(row: dict[str, Any], tv_psnr: float) -> dict[str, Any] | None
 
 
 def time_per_iteration(
-    width: int, samples: int, batch: int = 512, compiled: bool = False, timed: int = 5
+    width: int, samples: int, batch: int = 512, compiled: bool = False, timed: int = 3
 ) -> float:
-    """Median seconds of one Adam step on B rays x N mid-point samples with the regulariser."""
+    """Median seconds of one Adam step on B rays x N mid-point samples with the regulariser
+    (after one warm-up step, two for a compiled step)."""
     geometry = geometry_for(512)
     rays = make_ray_set(geometry)
     torch.manual_seed(0)
@@ -172,14 +173,15 @@ def time_per_iteration(
     step = torch.compile(loss_fn, dynamic=False) if compiled else loss_fn
     generator = torch.Generator().manual_seed(0)
     times = []
-    for k in range(2 + timed):
+    warmup = 2 if compiled else 1
+    for k in range(warmup + timed):
         index = torch.randint(0, rays.count, (batch,), generator=generator)
         start = time.perf_counter()
         loss = step(index)
         optimiser.zero_grad(set_to_none=True)
         loss.backward()
         optimiser.step()
-        if k >= 2:
+        if k >= warmup:
             times.append(time.perf_counter() - start)
     return statistics.median(times)
 
@@ -262,6 +264,13 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     for kind, values in (("width", widths), ("samples", samples)):
         for value in values:
             width, n = (value, 256) if kind == "width" else (128, value)
+            done = [
+                r for r in abl["width"] + abl["samples"] if (r["width"], r["samples"]) == (width, n)
+            ]
+            if done:  # resume a stopped run; the (128, 256) row serves both tables
+                if done[0] not in abl[kind]:
+                    abl[kind].append(done[0])
+                continue
             print(f"\n[ablation] width {width} N {n}", flush=True)
             row: dict[str, Any] = {"width": width, "samples": n}
             row["params"] = count_parameters(Siren(SirenConfig(width=width)))

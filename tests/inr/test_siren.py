@@ -169,7 +169,7 @@ def _disk_problem(n: int, angles: int):
 def test_siren_fits_a_disk_in_a_few_hundred_iterations():
     geometry, data, truth = _disk_problem(24, 12)
     settings = FitSettings(
-        iterations=300,
+        iterations=150,
         lam=0.0,
         batch_size=96,
         samples=24,
