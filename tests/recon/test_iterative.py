@@ -123,7 +123,7 @@ def test_tv_beats_sirt_and_fbp_on_few_noisy_angles():
     truth = rasterize(shapes, grid)
     op = make_projector(geometry)
     lam = 1.6 * np.sqrt(15) * 0.02 * float(torch.sqrt(torch.mean(y**2)))
-    q_tv = psnr(tv(op, y, lam, iterations=300).image.numpy(), truth)
+    q_tv = psnr(tv(op, y, lam, iterations=150).image.numpy(), truth)
     q_sirt = psnr(sirt(op, y, 100).image.numpy(), truth)
     q_fbp = psnr(fbp(geometry, y).numpy(), truth)
     assert q_tv > q_sirt + 1.0 and q_tv > q_fbp + 3.0, (q_tv, q_sirt, q_fbp)
