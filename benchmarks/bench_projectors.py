@@ -4,7 +4,8 @@ Run from the repository root: ``python -m benchmarks.bench_projectors [--quick]`
 and writes ``benchmarks/results/projectors.json``. Times are medians over repeats; ratios are to
 ASTRA measured in the same process (the machine is shared and noisy). Accuracy is the relative RMS
 error against exact analytic line integrals of the Shepp-Logan ellipses (rasterised with 4x4
-supersampling on the same grid), over all rays.
+supersampling on the same grid), over all rays. "build" is the projector's set-up plus its first
+forward call (matrix assembly for 2D / parallel3d, sampling grids for cone3d).
 """
 
 from __future__ import annotations
@@ -79,11 +80,12 @@ def bench_case(
     method: Method = "auto",
 ) -> dict[str, Any]:
     """Build time, forward and adjoint medians of ours (and ASTRA's when it applies)."""
+    supersample = 4 if geometry.ndim == 2 else 2
+    x = torch.from_numpy(rasterize(_phantom(geometry), geometry.volume, supersample=supersample))
     clear_matrix_cache()
     start = time.perf_counter()
     op = make_projector(geometry, method=method)
-    x = torch.from_numpy(rasterize(_phantom(geometry), geometry.volume, supersample=4))
-    y = op.forward(x)  # builds lazily created tensors too
+    y = op.forward(x)  # the build includes the first call (lazy tensors, sampling grids)
     build = time.perf_counter() - start
     row: dict[str, Any] = {
         "case": name,
