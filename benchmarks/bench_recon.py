@@ -239,10 +239,12 @@ def _ratio(rows: list[dict[str, Any]], algorithm: str) -> float | None:
 
 
 def _targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    largest = max((r["n"] for r in rows if r["phantom"] == "shepp_logan"), default=0)
+
     def pick(angles: int, eta: float, library: str, prefix: str) -> dict[str, Any] | None:
         for r in rows:
             if (
-                r["n"] == 256
+                r["n"] == largest
                 and r["phantom"] == "shepp_logan"
                 and r["angles"] == angles
                 and r["eta"] == eta
