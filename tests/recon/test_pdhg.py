@@ -134,3 +134,39 @@ def test_pdhg_rejects_mismatched_blocks():
         pdhg(K, BlockFunction([ZeroFunction()]), ZeroFunction())
     with pytest.raises(TypeError):
         pdhg(K, ZeroFunction(), ZeroFunction())
+
+
+def test_pdhg_adaptive_and_per_block_steps_reach_the_same_minimiser(dense_operator, rng):
+    m = rng.standard_normal((30, 16))
+    b = torch.tensor(m @ rng.standard_normal(16), dtype=torch.float32)
+    op = dense_operator(m, (16,), (30,))
+    x_ref, _ = nnls(m, b.numpy().astype(np.float64))
+    # badly scaled fixed steps (tau / sigma = 1e6) are slow; residual balancing repairs them
+    L = op.norm()  # noqa: N806
+    slow = pdhg(op, L2Data(b), NonNegative(), tau=1e3 / L, sigma=1e-3 / L, iterations=100, tol=0)
+    fast = pdhg(
+        op,
+        L2Data(b),
+        NonNegative(),
+        tau=100 / L,
+        sigma=0.01 / L,
+        iterations=300,
+        tol=0,
+        adaptive=True,
+    )
+    err = {
+        k: float(np.abs(r.image.numpy() - x_ref).max()) for k, r in (("slow", slow), ("fast", fast))
+    }
+    assert err["fast"] < 1e-5 < err["slow"], err
+    # one dual step per block: [A; I] with f = [L2, 0-weight L1] is the same NNLS problem
+    K = BlockOperator([op, dense_operator(np.eye(16), (16,), (16,))])  # noqa: N806
+    f = BlockFunction([L2Data(b), L1Norm(weight=0.0)])
+    res = pdhg(
+        K,
+        f,
+        NonNegative(),
+        tau=0.5 / K.norm(),
+        sigma=(1.0 / K.norm(), 2.0 / K.norm()),
+        iterations=3000,
+    )
+    assert float(np.abs(res.image.numpy() - x_ref).max()) < 1e-2
