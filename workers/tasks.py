@@ -185,6 +185,10 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         state, error, summary = "failed", error_record(exc), None
     finally:
         heartbeat.stopped.set()
+    if heartbeat.lost or not store.renew(job_id, worker, settings.lease_seconds):
+        # Another delivery took the job over (our lease lapsed): its run owns the output folder
+        # and the outcome; this one must touch neither.
+        return JobOutcome(job_id=job_id, outcome="duplicate")
     if state != "succeeded":
         shutil.rmtree(outdir, ignore_errors=True)
     listing = storage.artifacts(job_id) if state == "succeeded" and not row.parent_id else None

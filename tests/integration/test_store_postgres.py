@@ -63,3 +63,35 @@ def test_pagination_keyset_on_postgres(pg_url: str) -> None:
         if token is None:
             break
     assert ids <= set(seen) and len(seen) == len(set(seen))
+
+
+def test_missing_server_fails_under_ci(monkeypatch: pytest.MonkeyPatch) -> None:
+    from integ_helpers import free_port, need_server
+
+    port = free_port()  # nothing listens there
+    monkeypatch.setenv("CI", "1")
+    with pytest.raises(pytest.fail.Exception):
+        need_server("nothing", port)
+    monkeypatch.delenv("CI")
+    with pytest.raises(pytest.skip.Exception):
+        need_server("nothing", port)
+
+
+def test_lost_lease_leaves_the_new_owner_alone(pg_url: str, tmp_path) -> None:
+    from workers.settings import Settings
+    from workers.storage import Storage
+    from workers.tasks import run_job
+
+    settings = Settings(database_url=pg_url, data_dir=tmp_path, diagnostics=True, _env_file=None)  # type: ignore[call-arg]
+    store = Store(pg_url)
+    job_id = _job(store)
+    with store.session() as s:
+        row = s.get(JobRow, job_id)
+        assert row is not None
+        row.params = {"iterations": 1, "seconds_per_iteration": 0.0}
+        row.dataset_id = None
+    outcome = run_job(job_id, settings)
+    assert outcome.outcome == "succeeded"
+    assert Storage(tmp_path).artifact_path(job_id, "run.json") is not None
+    assert store.get_job(job_id).runs == 1  # type: ignore[union-attr]
+    assert run_job(job_id, settings).outcome == "duplicate"  # a redelivery of a finished job
