@@ -251,3 +251,32 @@ def test_restart_keeps_records_and_requeues(settings: Settings, tmp_path: Path) 
             wait_state(client, long["id"], ("succeeded", "failed"), timeout=60)["state"]
             == "succeeded"
         )
+
+
+def test_queue_routing_by_device_and_request(shared: Any) -> None:
+    client, dataset, _ = shared
+    cuda = submit(client, dataset["id"], device="cuda", iterations=1, seconds_per_iteration=0)
+    assert cuda["queue"] == "gpu"
+    cpu = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
+    assert cpu["queue"] == "cpu"
+    forced = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "params": {"seconds_per_iteration": 0, "iterations": 1},
+            "queue": "gpu",
+        },
+    ).json()
+    assert forced["queue"] == "gpu"
+    hook = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "webhook_url": "http://127.0.0.1:9/x",
+        },
+    )
+    assert hook.status_code == 422 and "WEBHOOK_SECRET" in hook.json()["detail"]
+    for job in (cuda, cpu, forced):
+        wait_state(client, job["id"], ("succeeded", "failed"))
