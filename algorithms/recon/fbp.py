@@ -140,12 +140,16 @@ def fbp(
     data: np.ndarray | torch.Tensor,
     filter: str = "ram-lak",
     device: str = "cpu",
+    circle: bool = False,
 ) -> torch.Tensor:
     """Filtered backprojection (FDK for ``cone3d``) of ``data`` in the layout of ``geometry``.
 
     ``data``: sinogram (angles, detector) or projections (angles, rows, cols), line integrals in
     world units. Returns the volume, float32 on ``device``, shape ``geometry.volume.shape``, in
     attenuation per world unit. ``filter``: ram-lak (default), shepp-logan, cosine, hamming, hann.
+    ``circle``: zero the voxels outside the in-plane field of view (the largest circle about the
+    rotation axis that every view sees; what scikit-image's ``circle=True`` does), where FBP values
+    are unreliable. Off by default, like ASTRA.
     """
     dev = resolve_device(device)
     sino = _as_tensor(data, geometry.data_shape, dev)
@@ -153,8 +157,32 @@ def fbp(
     d_theta = angle_weights(angles)
     scan_range = _angular_range(angles)
     if isinstance(geometry, Parallel2D | Parallel3D):
-        return _fbp_parallel(geometry, sino, filter, d_theta, scan_range)
-    return _fbp_divergent(geometry, sino, filter, d_theta, scan_range)
+        volume = _fbp_parallel(geometry, sino, filter, d_theta, scan_range)
+    else:
+        volume = _fbp_divergent(geometry, sino, filter, d_theta, scan_range)
+    if circle:
+        volume = volume * field_of_view(geometry).to(volume.device)
+    return volume
+
+
+def field_of_view(geometry: Geometry) -> torch.Tensor:
+    """In-plane mask (ny, nx) of the voxels within the radius every view sees (float32 0/1)."""
+    if isinstance(geometry, Parallel2D | Fan2D):
+        n_cols, spacing = geometry.det_count, geometry.det_spacing
+    else:
+        n_cols, spacing = geometry.det_cols, geometry.det_spacing[1]
+    # outermost detector pixel centres (beyond them the interpolation reads zeros), from the axis
+    half = (n_cols - 1) / 2.0 * spacing
+    edges = np.array([-half, half]) - geometry.axis_u()
+    if isinstance(geometry, Fan2D | Cone3D):
+        d_so = geometry.source_origin
+        virtual = np.abs(edges) / geometry.magnification
+        radius = float(np.min(d_so * np.sin(np.arctan(virtual / d_so))))
+    else:
+        radius = float(np.min(np.abs(edges)))
+    grid = geometry.volume
+    yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
+    return torch.as_tensor(np.hypot(xx, yy) <= radius, dtype=torch.float32)
 
 
 def _fbp_parallel(

@@ -139,3 +139,21 @@ def test_fbp_rejects_bad_input():
     bad[0, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         fbp(geometry, bad)
+
+
+def test_fbp_circle_masks_outside_the_field_of_view():
+    par = Parallel2D(angles=_angles(60, np.pi), volume=GRID2, det_count=40)  # FOV radius 19.5 < 24
+    fan = Fan2D(
+        angles=_angles(90, 2 * np.pi),
+        volume=GRID2,
+        det_count=60,
+        source_origin=100.0,
+        origin_detector=50.0,
+    )
+    for geometry, radius in ((par, 19.5), (fan, 100.0 * np.sin(np.arctan(29.5 / 1.5 / 100.0)))):
+        sino = line_integrals(DISK, *ray_bundle(geometry))
+        plain, masked = fbp(geometry, sino).numpy(), fbp(geometry, sino, circle=True).numpy()
+        yy, xx = np.meshgrid(GRID2.y_centers(), GRID2.x_centers(), indexing="ij")
+        r = np.hypot(xx, yy)
+        assert np.all(masked[r > radius + 1e-6] == 0) and np.abs(plain[r > radius + 1]).max() > 0
+        assert np.array_equal(masked[r < radius - 1e-6], plain[r < radius - 1e-6])
