@@ -1,7 +1,7 @@
 """DALM benchmark: paper A Table I (PSNR/SSIM vs noise), limited angle Dice, fan beam, Table II timing.
 
-Baselines measured in the same run on the same data: SART (10 random-order sweeps), TV (PDHG,
-scale-free weight) and TV followed by k-means into the phantom's materials. Data are exact
+Baselines measured in the same run on the same data: SART (5 random-order sweeps), TV (100 PDHG
+iterations, scale-free weight) and TV followed by k-means into the phantom's materials. Data are exact
 analytic line integrals of the foundation's five material phantoms (no inverse crime: DALM's
 mesh cannot represent the disks and ellipses exactly), 30 angles over 180 degrees, 256 detector
 pixels; the truth is the phantom rasterised on the 256^2 grid (4x4 supersampled, i.e. a
@@ -38,6 +38,8 @@ PAPER_TABLE_I = {  # eta: (SART psnr, TVR-DART psnr, DALM psnr, SART ssim, TVR-D
     0.03: (20.8, 19.0, 23.1, 0.70, 0.81, 0.90),
 }
 TV_RELATIVE = 0.01  # TV weight relative to mean |A^T y| (the classic pipeline's default)
+SART_SWEEPS = 5
+TV_ITERATIONS = 100
 
 
 def parallel(n: int, angles: int = 30, lo_deg: float = 0.0, hi_deg: float = 180.0) -> Parallel2D:
@@ -50,7 +52,7 @@ def parallel(n: int, angles: int = 30, lo_deg: float = 0.0, hi_deg: float = 180.
 def _save_partial(obj: dict) -> None:
     """Results so far (a long run that is cut short still leaves its rows)."""
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.with_suffix(".partial.json").write_text(json.dumps(obj, indent=1))
+    RESULTS.with_name("dalm.partial.json").write_text(json.dumps(obj, indent=1))
 
 
 def run_baselines(
@@ -61,11 +63,11 @@ def run_baselines(
     y = torch.as_tensor(data, dtype=torch.float32)
     out: dict[str, tuple[np.ndarray, float]] = {}
     t0 = time.perf_counter()
-    img = sart(op, y, iterations=10, order="random", seed=0).image.numpy()
+    img = sart(op, y, iterations=SART_SWEEPS, order="random", seed=0).image.numpy()
     out["SART"] = (img, time.perf_counter() - t0)
     t0 = time.perf_counter()
     lam = TV_RELATIVE * float(op.adjoint(y).abs().mean())
-    img_tv = tv(op, y, lam, iterations=200).image.numpy()
+    img_tv = tv(op, y, lam, iterations=TV_ITERATIONS).image.numpy()
     t_tv = time.perf_counter() - t0
     out["TV"] = (img_tv, t_tv)
     t0 = time.perf_counter()
@@ -204,77 +206,102 @@ def summarise(rows: list[dict], etas: list[float]) -> list[dict]:
     return out
 
 
+def report(summary: list[dict], rows: list[dict]) -> None:
+    """Print the summary table beside paper A's Table I and the Table II-style timing split."""
+    methods = ("SART", "TV", "TV+kmeans", "DALM")
+    print(
+        "mean over phantoms  PSNR (dB): SART TV TV+km DALM | SSIM: SART TV TV+km DALM | paper (SART/TVR-DART/DALM)"
+    )
+    for s in summary:
+        paper = PAPER_TABLE_I.get(s["eta"])
+        ptxt = (
+            f"{paper[0]:.1f}/{paper[1]:.1f}/{paper[2]:.1f} dB, {paper[3]:.2f}/{paper[4]:.2f}/{paper[5]:.2f}"
+            if paper
+            else ""
+        )
+        print(
+            f"eta {s['eta']:.2f}  "
+            + " ".join(f"{s[m]['psnr']:6.2f}" for m in methods)
+            + " | "
+            + " ".join(f"{s[m]['ssim']:6.3f}" for m in methods)
+            + f" | {ptxt}"
+        )
+    for s in summary:
+        print(
+            f"time per phantom, eta {s['eta']:.2f} (median s): SART {s['SART']['seconds_median']:.1f}, "
+            f"TV {s['TV']['seconds_median']:.1f}, DALM {s['DALM']['seconds_median']:.1f} "
+            f"(DALM / SART x{s['dalm_time_ratio_to_sart']:.2f})"
+        )
+    for r in rows:
+        if r["phantom"] == "foam" and r["eta"] == 0.0:
+            t, mesh = r["DALM"]["timings"], r["DALM"]["mesh"]
+            print(
+                f"Table II (foam, l1 = 4): initialisation {t['initialisation']:.1f} s, projection and "
+                f"estimates {t['projection_and_estimates']:.1f} s, deformation {t['deformation']:.1f} s, "
+                f"total {t['total']:.1f} s ({r['DALM']['iterations']} iterations); mesh {mesh}"
+            )
+
+
+def merge(paths: list[Path], out: Path) -> None:
+    """Concatenate the rows of several runs (phantoms split over processes) and re-summarise."""
+    parts = [json.loads(p.read_text()) for p in paths]
+    rows = [r for part in parts for r in part["table_i"]]
+    summary = summarise(rows, sorted({r["eta"] for r in rows}))
+    merged = dict(parts[0])
+    merged.update(
+        table_i=rows,
+        summary=summary,
+        limited_angle=[r for part in parts for r in part["limited_angle"]],
+        fan_beam=[r for part in parts for r in part["fan_beam"]],
+        seconds=sum(part["seconds"] for part in parts),
+    )
+    report(summary, rows)
+    out.write_text(json.dumps(merged, indent=1))
+    print(f"wrote {out}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
         "--quick", action="store_true", help="128^2, two phantoms, two noise levels"
     )
+    parser.add_argument("--phantoms", default=None, help="comma-separated subset of the phantoms")
+    parser.add_argument("--no-extra", action="store_true", help="skip limited angle and fan beam")
+    parser.add_argument("--out", type=Path, default=RESULTS, help="result file")
+    parser.add_argument("--size", type=int, default=None, help="grid size (default 256, quick 128)")
+    parser.add_argument("--etas", default=None, help="comma-separated noise levels")
+    parser.add_argument("--merge", nargs="+", type=Path, help="merge these result files into --out")
     args = parser.parse_args()
+    if args.merge:
+        merge(args.merge, args.out)
+        return
     torch.set_num_threads(2)
-    names = list(material_phantoms())
     if args.quick:
-        n, phantoms, etas, ranges, fan_names = (
-            128,
-            ["two_materials", "three_materials"],
-            [0.0, 0.03],
-            [60.0],
-            ["two_materials"],
-        )
+        n, phantoms, etas = 128, ["two_materials", "three_materials"], [0.0, 0.03]
+        ranges, fan_names = [60.0], ["two_materials"]
     else:
-        n, phantoms, etas, ranges, fan_names = (
-            256,
-            names,
-            [0.0, 0.01, 0.02, 0.03],
-            [60.0, 45.0],
-            names,
-        )
+        n, phantoms, etas = 256, list(material_phantoms()), [0.0, 0.01, 0.02, 0.03]
+        ranges, fan_names = [60.0, 45.0], ["two_materials", "three_materials"]
+    if args.phantoms:
+        phantoms = args.phantoms.split(",")
+    if args.size:
+        n = args.size
+    if args.etas:
+        etas = [float(e) for e in args.etas.split(",")]
+    if args.no_extra:
+        ranges, fan_names = [], []
     started = time.perf_counter()
     print(f"Table I ({n}^2, 30 angles over 180 deg, PSNR/SSIM):", flush=True)
     rows = table_i(n, phantoms, etas)
     summary = summarise(rows, etas)
-    print("Limited angle (three_materials, 30 angles):", flush=True)
+    print("Limited angle (three_materials, 30 angles, noise-free):", flush=True)
     limited = limited_angle(n, "three_materials", ranges)
     print("Fan beam (30 angles over 360 deg, eta = 0.01):", flush=True)
     fan = fan_beam(n, fan_names, 0.01)
     print()
-    print(
-        "mean over phantoms       PSNR (dB)                         SSIM                              paper A Table I (SART / TVR-DART / DALM)"
-    )
-    print("eta    SART   TV     TV+km  DALM   SART   TV     TV+km  DALM   PSNR            SSIM")
-    for s in summary:
-        paper = PAPER_TABLE_I.get(s["eta"])
-        ptxt = (
-            f"{paper[0]:.1f}/{paper[1]:.1f}/{paper[2]:.1f}  {paper[3]:.2f}/{paper[4]:.2f}/{paper[5]:.2f}"
-            if paper
-            else ""
-        )
-        print(
-            f"{s['eta']:.2f}  "
-            + " ".join(f"{s[m]['psnr']:6.2f}" for m in ("SART", "TV", "TV+kmeans", "DALM"))
-            + " "
-            + " ".join(f"{s[m]['ssim']:6.3f}" for m in ("SART", "TV", "TV+kmeans", "DALM"))
-            + f"   {ptxt}"
-        )
-    print()
-    print(
-        "time per phantom (median s): "
-        + ", ".join(
-            f"eta {s['eta']:.2f}: SART {s['SART']['seconds_median']:.1f} TV {s['TV']['seconds_median']:.1f} "
-            f"DALM {s['DALM']['seconds_median']:.1f} (x{s['dalm_time_ratio_to_sart']:.1f} SART)"
-            for s in summary
-        )
-    )
-    foam = [r for r in rows if r["phantom"] == "foam" and r["eta"] == 0.0]
-    if foam:
-        t = foam[0]["DALM"]["timings"]
-        mesh = foam[0]["DALM"]["mesh"]
-        print(
-            f"Table II (foam, l1 = 4): init {t['initialisation']:.1f} s, projection+estimates "
-            f"{t['projection_and_estimates']:.1f} s, deformation {t['deformation']:.1f} s, total "
-            f"{t['total']:.1f} s; mesh {mesh}"
-        )
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
+    report(summary, rows)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(
         json.dumps(
             {
                 "size": n,
@@ -290,7 +317,7 @@ def main() -> None:
             indent=1,
         )
     )
-    print(f"wrote {RESULTS}")
+    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
