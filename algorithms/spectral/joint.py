@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from algorithms.operators.base import LinearOperator, resolve_device
+from algorithms.operators.base import LinearOperator, power_norm, resolve_device
 from algorithms.operators.gradient import Gradient2D
 from algorithms.operators.projector import make_projector
 from algorithms.progress import Callback, IterationState, notify
@@ -49,16 +49,41 @@ def default_iterations(method: str, num_projections: int) -> int:
     return PAPER_ITERATIONS[row][method]
 
 
+# ||D|| <= sqrt(8) for 2D forward differences (tight as the grid grows): an exact bound is as
+# good as the power method for the step sizes and costs nothing.
+GRADIENT_2D_NORM = math.sqrt(8.0)
+_NORMS: dict[Any, float] = {}
+
+
 def make_spectral_operators(
     geometry: Any, device: str = "cpu"
 ) -> tuple[LinearOperator, LinearOperator]:
     """The foundation's image projector of ``geometry`` and the 2D gradient on its grid."""
     projector = make_projector(geometry, device=device)
+    key = (geometry, str(projector.device))
+    if key in _NORMS:
+        projector._norm_cache = _NORMS[key]
+    else:
+        if len(_NORMS) > 32:
+            _NORMS.clear()
+        _NORMS[key] = projector_norm(projector)
     if len(projector.domain_shape) != 2:
         raise ValueError(
             f"spectral reconstruction is 2D (one slice); the volume has shape {projector.domain_shape}"
         )
     return projector, Gradient2D(tuple(projector.domain_shape), device=device)
+
+
+def projector_norm(projector: LinearOperator, iterations: int = 20) -> float:
+    """||A|| by 20 power iterations with a 1 % margin, kept on the operator (``_norm_cache``).
+
+    20 iterations agree with 50 to ~0.1 % on tomographic projectors; the margin keeps PDHG's
+    step condition safe. ``make_spectral_operators`` also keeps it per geometry, so a screening
+    line scanning bag after bag with one geometry pays for it once.
+    """
+    if projector._norm_cache is None:
+        projector._norm_cache = 1.01 * power_norm(projector, iterations=iterations)
+    return projector._norm_cache
 
 
 class _Batched(LinearOperator):
@@ -77,7 +102,7 @@ class _Batched(LinearOperator):
         return self.op.adjoint(y)
 
     def norm(self, iterations: int = 50, seed: int = 0) -> float:
-        return self.op.norm()
+        return GRADIENT_2D_NORM if isinstance(self.op, Gradient2D) else projector_norm(self.op)
 
 
 def _snapshot(x: torch.Tensor) -> Callable[[], torch.Tensor]:
@@ -152,7 +177,7 @@ def reconstruct_bins(
     if method == "sirt":
         return sirt_bins(projector, sinograms, n_iter, nonneg=nonneg, callback=callback)
     bins = int(sinograms.shape[0])
-    norm_a, norm_d = projector.norm(), gradient.norm()
+    norm_a, norm_d = projector_norm(projector), GRADIENT_2D_NORM
     K = BlockOperator([_Batched(projector, bins), _Batched(gradient, bins)])  # noqa: N806
     f = BlockFunction([L2Data(sinograms, weight=lam), REGULARIZERS[method](weight=1.0)])
     g: ConvexFunction = NonNegative() if nonneg else ZeroFunction()

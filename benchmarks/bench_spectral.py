@@ -1,0 +1,398 @@
+"""Spectral benchmark: correlation per method and projections, noisy-bin robustness, SIMCAD classification, speed.
+
+Run ``python -m benchmarks.bench_spectral [--quick]`` from the repository root; prints tables and
+writes ``benchmarks/results/spectral.json``. Data are exact line integrals of rod phantoms
+(paper D Tables 2/3 materials, xraydb LACs over 15 bins 33.2-132.4 keV) with Gaussian noise of
+absolute sigma on the line integrals; reconstructions use the foundation's Joseph projector.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from algorithms.spectral.joint import (
+    correlation_per_bin,
+    default_iterations,
+    lcurve_corner,
+    make_spectral_operators,
+    objective_terms,
+    reconstruct_bins,
+)
+from algorithms.spectral.library import build_library
+from algorithms.spectral.materials import bin_centers, per_cm_factor
+from algorithms.spectral.phantoms import (
+    SpectralPhantom,
+    add_noise,
+    calibration_phantoms,
+    rod_references,
+    test_phantoms,
+)
+from algorithms.spectral.screening import calibrate_scans, classify_scan
+
+RESULTS = Path(__file__).parent / "results" / "spectral.json"
+LAMBDAS = {"linf_vtv": [0.1, 0.3, 1.0], "tnv": [1.0, 3.0, 10.0], "tv": [3.0, 10.0, 30.0]}
+PAPER_CLASSIFICATION = {  # paper D §3.6, 7 projections: mean |deviation| % (rho_e, Zeff)
+    "linf_vtv": (3.5, 2.4),
+    "tnv": (3.4, 3.1),
+    "tv": (3.8, 4.2),
+    "sirt": (13.9, 3.0),
+}
+NOISY_BINS_KEV = (48.7, 101.6)
+
+
+def _scaled(ph: SpectralPhantom, size: int) -> SpectralPhantom:
+    """The same physical phantom (128 mm field) on a ``size`` grid."""
+    return SpectralPhantom(rods=ph.rods, size=size, voxel_size=128.0 / size)
+
+
+def _phantom_set(kind: str, size: int) -> list[SpectralPhantom]:
+    radius = 18.0 * size / 256
+    maker = calibration_phantoms if kind == "calibration" else test_phantoms
+    return [_scaled(p, size) for p in maker(size, radius)]
+
+
+def _recon(ph, n_proj, method, lam, iterations, sigma, seed, bin_sigma=None, tol=0.0):
+    geometry = ph.geometry(n_proj)
+    projector, gradient = make_spectral_operators(geometry)
+    data = add_noise(ph.sinograms(geometry), sigma=sigma, bin_sigma=bin_sigma, seed=seed)
+    p = torch.tensor(data, dtype=torch.float32)
+    start = time.perf_counter()
+    res = reconstruct_bins(
+        projector, gradient, p, method=method, lam=lam, iterations=iterations, tol=tol
+    )
+    seconds = time.perf_counter() - start
+    return res, seconds, (projector, gradient, p)
+
+
+def _iters(method: str, n_proj: int, cap: int | None) -> int:
+    n = default_iterations(method, n_proj)
+    return n if cap is None else min(n, cap)
+
+
+def quality(size: int, projections: list[int], cap: int | None, sigma: float) -> dict[str, Any]:
+    """Mean correlation over bins per method at its best lambda, and the L-curve's pick."""
+    ph = _phantom_set("test", size)[0]
+    truth = ph.image()
+    out: dict[str, Any] = {}
+    for n_proj in projections:
+        row: dict[str, Any] = {}
+        for method in ["sirt", "tv", "tnv", "linf_vtv"]:
+            lams = [1.0] if method == "sirt" else LAMBDAS[method]
+            sweep = []
+            for lam in lams:
+                it = _iters(method, n_proj, cap)
+                res, secs, (op, grad, p) = _recon(ph, n_proj, method, lam, it, sigma, seed=n_proj)
+                cc = float(correlation_per_bin(res.image, truth).mean())
+                r_norm, reg = objective_terms(op, grad, res.image, p, method)
+                sweep.append(
+                    {
+                        "lambda": lam,
+                        "cc": cc,
+                        "residual_norm": r_norm,
+                        "reg_norm": reg,
+                        "seconds": secs,
+                        "iterations": res.iterations,
+                    }
+                )
+                print(
+                    f"  quality {n_proj:3d} proj {method:9s} lambda {lam:6.2f}: r = {cc:.4f} ({secs:.1f} s)",
+                    flush=True,
+                )
+            best = max(sweep, key=lambda s: s["cc"])
+            corner = None
+            if len(sweep) >= 3:
+                k = lcurve_corner(
+                    [s["residual_norm"] for s in sweep], [s["reg_norm"] for s in sweep]
+                )
+                corner = sweep[k]["lambda"]
+            row[method] = {
+                "best_lambda": best["lambda"],
+                "cc": best["cc"],
+                "lcurve_lambda": corner,
+                "sweep": sweep,
+            }
+        out[str(n_proj)] = row
+    return out
+
+
+def noisy_bins(
+    size: int, n_proj: int, cap: int | None, lam: dict[str, float], sigma_bad: float
+) -> dict[str, Any]:
+    """Paper D §3.4: large sigma on the 48.7 and 101.6 keV bins; per-bin correlation TV vs joint."""
+    ph = _phantom_set("test", size)[0]
+    truth = ph.image()
+    centres = bin_centers(ph.edges_kev)
+    bad = [int(np.argmin(np.abs(centres - e))) for e in NOISY_BINS_KEV]
+    out: dict[str, Any] = {"bins": bad, "sigma": sigma_bad}
+    for method in ["tv", "tnv", "linf_vtv"]:
+        it = _iters(method, n_proj, cap)
+        res, _, _ = _recon(
+            ph, n_proj, method, lam[method], it, 0.05, seed=7, bin_sigma={b: sigma_bad for b in bad}
+        )
+        cc = correlation_per_bin(res.image, truth)
+        out[method] = {
+            "lambda": lam[method],
+            "cc_per_bin": [float(v) for v in cc],
+            "cc_noisy_bins": [float(cc[b]) for b in bad],
+        }
+        print(
+            f"  noisy bins {method:9s}: r at {NOISY_BINS_KEV} keV = {[round(float(cc[b]), 4) for b in bad]}",
+            flush=True,
+        )
+    return out
+
+
+def classification(
+    size: int, n_proj: int, cap: int | None, lam: dict[str, float], sigma: float
+) -> dict[str, Any]:
+    """Calibrate on the Table 2 rods, classify the Table 3 rods (held out), per method."""
+    library, rules = build_library()
+    cal_set, test_set = _phantom_set("calibration", size), _phantom_set("test", size)
+    factor = per_cm_factor("mm")
+    out: dict[str, Any] = {}
+    for method in ["sirt", "tv", "tnv", "linf_vtv"]:
+        it = _iters(method, n_proj, cap)
+        scans = []
+        for k, ph in enumerate(cal_set):
+            res, _, _ = _recon(ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=100 + k)
+            scans.append((res.image.numpy() * factor, rod_references(ph)))
+        edges = cal_set[0].edges_kev
+        cal = calibrate_scans(scans, bin_centers(edges), energy_edges_kev=edges)
+        rows = []
+        for k, ph in enumerate(test_set):
+            res, _, _ = _recon(ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=200 + k)
+            regions, _, _ = classify_scan(res.image.numpy() * factor, cal, library, rules)
+            for rod in ph.rods:
+                near = min(
+                    regions,
+                    key=lambda r: np.hypot(
+                        r["centroid"][0] - rod.center[0], r["centroid"][1] - rod.center[1]
+                    ),
+                    default=None,
+                )
+                ok = (
+                    near is not None
+                    and np.hypot(
+                        near["centroid"][0] - rod.center[0], near["centroid"][1] - rod.center[1]
+                    )
+                    < rod.radius / 2
+                )
+                rho_ref, z_ref = rod.material.rho_e(), rod.material.z_eff(cal.zeff_exponent)
+                if ok and near["rho_e"]["value"] and near["z_eff"]["value"]:
+                    d_rho = 100 * (near["rho_e"]["value"] / rho_ref - 1)
+                    d_z = 100 * (near["z_eff"]["value"] / z_ref - 1)
+                    match = near["match"]["material"]
+                else:
+                    d_rho = d_z = float("nan")
+                    match = None
+                rows.append(
+                    {
+                        "material": rod.material.name,
+                        "rho_e_ref": rho_ref,
+                        "z_eff_ref": z_ref,
+                        "d_rho_pct": d_rho,
+                        "d_z_pct": d_z,
+                        "match": match,
+                    }
+                )
+        d_rho = [abs(r["d_rho_pct"]) for r in rows if np.isfinite(r["d_rho_pct"])]
+        d_z = [abs(r["d_z_pct"]) for r in rows if np.isfinite(r["d_z_pct"])]
+        out[method] = {
+            "lambda": lam.get(method, 1.0),
+            "iterations": it,
+            "n": cal.n,
+            "zeff_exponent": cal.zeff_exponent,
+            "mean_abs_d_rho_pct": float(np.mean(d_rho)) if d_rho else None,
+            "mean_abs_d_z_pct": float(np.mean(d_z)) if d_z else None,
+            "found": len(d_rho),
+            "materials": rows,
+        }
+        print(
+            f"  classification {method:9s}: |d rho_e| {_pct(out[method]['mean_abs_d_rho_pct'])}  |d Zeff| {_pct(out[method]['mean_abs_d_z_pct'])}  ({len(d_rho)}/{len(rows)} found)",
+            flush=True,
+        )
+    return out
+
+
+def speed(
+    size: int,
+    conv_size: int,
+    n_proj: int,
+    lam: dict[str, float],
+    per_iter_iterations: int,
+    tol: float,
+) -> dict[str, Any]:
+    """Per-iteration time at ``size``, iterations/time to convergence at ``conv_size``, end to end.
+
+    End to end = operators (norm cached per geometry, as on a screening line) + reconstruction
+    with ``per_iter_iterations`` iterations + segmentation and classification; the time with
+    the converged iteration count is extrapolated from the per-iteration time (said so in the JSON).
+    """
+    from algorithms.spectral.simcad import Reference, calibrate
+
+    library, rules = build_library()
+    out: dict[str, Any] = {"size": size, "conv_size": conv_size, "tol": tol}
+    for label, grid in (("full", size), ("conv", conv_size)):
+        ph = _phantom_set("test", grid)[0]
+        edges = ph.edges_kev
+        refs = [
+            Reference(
+                r.material.name, r.material.composition, r.material.density, r.material.lac(edges)
+            )
+            for ph_c in _phantom_set("calibration", 32)
+            for r in ph_c.rods
+        ]
+        cal = calibrate(refs, bin_centers(edges))
+        geometry = ph.geometry(n_proj)
+        data = add_noise(ph.sinograms(geometry), sigma=0.05, seed=11)
+        make_spectral_operators(geometry)  # warm the per-geometry norm cache
+        for method in ["sirt", "tnv", "linf_vtv"]:
+            start = time.perf_counter()
+            projector, gradient = make_spectral_operators(geometry)
+            p = torch.tensor(data, dtype=torch.float32)
+            if label == "full":
+                iterations, tol_used = per_iter_iterations, 0.0
+            else:
+                iterations, tol_used = (
+                    (_iters(method, n_proj, None) if method == "sirt" else 2000),
+                    tol,
+                )
+            t0 = time.perf_counter()
+            res = reconstruct_bins(
+                projector,
+                gradient,
+                p,
+                method=method,
+                lam=lam.get(method, 1.0),
+                iterations=iterations,
+                tol=tol_used,
+            )
+            t1 = time.perf_counter()
+            classify_scan(res.image.numpy() * 10.0, cal, library, rules)
+            t2 = time.perf_counter()
+            row = out.setdefault(method, {})
+            if label == "full":
+                row["per_iteration_s"] = (t1 - t0) / res.iterations
+                row["setup_s"] = t0 - start
+                row["classify_s"] = t2 - t1
+                row["end_to_end_s_measured"] = t2 - start
+                row["iterations_measured"] = res.iterations
+            else:
+                row["conv_iterations"] = res.iterations
+                row["conv_seconds"] = t1 - t0
+                row["conv_per_iteration_s"] = (t1 - t0) / res.iterations
+        print(f"  speed ({label}, {grid}^2) done", flush=True)
+    for method in ["sirt", "tnv", "linf_vtv"]:
+        row = out[method]
+        n_conv = row["conv_iterations"]
+        row["end_to_end_s_extrapolated"] = (
+            row["setup_s"] + row["classify_s"] + n_conv * row["per_iteration_s"]
+        )
+        row["per_iteration_vs_sirt"] = row["per_iteration_s"] / out["sirt"]["per_iteration_s"]
+        print(
+            f"  speed {method:9s}: {size}^2 {row['per_iteration_s'] * 1e3:.0f} ms/iteration "
+            f"({row['per_iteration_vs_sirt']:.2f}x SIRT); {conv_size}^2 to tol {tol}: "
+            f"{n_conv} iterations, {row['conv_seconds']:.2f} s; {size}^2 end to end with {n_conv} "
+            f"iterations ~{row['end_to_end_s_extrapolated']:.1f} s",
+            flush=True,
+        )
+    out["linf_vtv_vs_tnv_per_iteration"] = (
+        out["linf_vtv"]["per_iteration_s"] / out["tnv"]["per_iteration_s"]
+    )
+    out["linf_vtv_vs_tnv_to_convergence"] = (
+        out["linf_vtv"]["conv_seconds"] / out["tnv"]["conv_seconds"]
+    )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="64 px, 100 iterations, fewer cases")
+    parser.add_argument(
+        "--size", type=int, default=None, help="grid size of quality/classification"
+    )
+    parser.add_argument(
+        "--cap", type=int, default=None, help="cap on the iterations (default Table 1)"
+    )
+    parser.add_argument("--speed-size", type=int, default=256)
+    parser.add_argument(
+        "--skip",
+        default="",
+        help="comma list of sections to skip (quality,noisy,classification,speed)",
+    )
+    args = parser.parse_args(argv)
+    torch.set_num_threads(2)
+    size = args.size or (64 if args.quick else 128)
+    cap = args.cap if args.cap is not None else (100 if args.quick else None)
+    projections = [7, 12] if args.quick else [7, 12, 36]
+    skip = set(filter(None, args.skip.split(",")))
+    results: dict[str, Any] = {
+        "size": size,
+        "iteration_cap": cap,
+        "sigma": 0.05,
+        "quick": args.quick,
+    }
+    lam = {"linf_vtv": 1.0, "tnv": 1.0, "tv": 3.0, "sirt": 1.0}
+    if "quality" not in skip:
+        print(
+            "== reconstruction quality (mean correlation over 15 bins, sigma 0.05) ==", flush=True
+        )
+        results["quality"] = quality(size, projections, cap, 0.05)
+        lam = {
+            m: results["quality"]["7"][m]["best_lambda"] for m in ["linf_vtv", "tnv", "tv", "sirt"]
+        }
+    if "noisy" not in skip:
+        print("== two very noisy bins (sigma 1.5 at 48.7 and 101.6 keV) ==", flush=True)
+        results["noisy_bins"] = noisy_bins(size, 12 if args.quick else 36, cap, lam, 1.5)
+    if "classification" not in skip:
+        print(
+            "== classification: calibrate on Table 2, classify Table 3, 7 projections ==",
+            flush=True,
+        )
+        results["classification"] = classification(size, 7, cap, lam, 0.05)
+    if "speed" not in skip:
+        print(f"== speed: {args.speed_size}^2, 15 bins, 7 projections ==", flush=True)
+        results["speed"] = speed(args.speed_size, size, 7, lam, 5 if args.quick else 10, 1e-3)
+    _print_tables(results)
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps(results, indent=1, default=float))
+    print(f"wrote {RESULTS}")
+    return 0
+
+
+def _pct(value: float | None) -> str:
+    return "  n/a" if value is None else f"{value:5.2f} %"
+
+
+def _print_tables(results: dict[str, Any]) -> None:
+    if "quality" in results:
+        print("\nmean correlation coefficient (best lambda)   SIRT     TV    TNV  Linf-VTV")
+        for n_proj, row in results["quality"].items():
+            print(
+                f"  {n_proj:>3s} projections                          "
+                + "  ".join(f"{row[m]['cc']:.4f}" for m in ["sirt", "tv", "tnv", "linf_vtv"])
+            )
+    if "classification" in results:
+        print("\nclassification, 7 projections      ours |d rho_e| / |d Zeff| %    paper")
+        for m, row in results["classification"].items():
+            paper = PAPER_CLASSIFICATION[m]
+            print(
+                f"  {m:9s}                        {_pct(row['mean_abs_d_rho_pct'])} / {_pct(row['mean_abs_d_z_pct'])}           {paper[0]:4.1f} / {paper[1]:3.1f}"
+            )
+    if "speed" in results:
+        sp = results["speed"]
+        print(
+            f"\nspeed: Linf-VTV / TNV per iteration {sp['linf_vtv_vs_tnv_per_iteration']:.3f}, to convergence {sp['linf_vtv_vs_tnv_to_convergence']:.3f}; end to end Linf-VTV ~{sp['linf_vtv']['end_to_end_s_extrapolated']:.1f} s (target 2 s)"
+        )
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
