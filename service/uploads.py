@@ -17,6 +17,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from service.errors import Problem
 
 MAX_FORM_FIELD = 1024 * 1024
+COALESCE_BYTES = 1024 * 1024
 SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -38,11 +39,13 @@ class _Writer:
     """Writes and hashes chunks on a thread (both release the GIL), so parsing the next chunk of the
     request overlaps with the disk; the bounded queue keeps memory flat when the disk is slower."""
 
-    def __init__(self, target: Path, depth: int = 64) -> None:
+    def __init__(self, target: Path, depth: int = 16) -> None:
         self.digest = hashlib.sha256()
         self.out: BinaryIO = open(target, "wb")  # noqa: SIM115 - closed by close()
         self.queue: queue.Queue[bytes | None] = queue.Queue(maxsize=depth)
         self.error: BaseException | None = None
+        self._pending: list[bytes] = []
+        self._pending_size = 0
         self.thread = threading.Thread(target=self._run, daemon=True, name="upload-writer")
         self.thread.start()
 
@@ -56,15 +59,26 @@ class _Writer:
                     self.error = exc
 
     async def put(self, chunk: bytes) -> None:
+        # Coalesce the socket's small chunks into ~1 MiB blocks: fewer queue hand-offs and writes.
+        self._pending.append(chunk)
+        self._pending_size += len(chunk)
+        if self._pending_size < COALESCE_BYTES:
+            return
+        block = b"".join(self._pending)
+        self._pending, self._pending_size = [], 0
         try:
-            self.queue.put_nowait(chunk)
+            self.queue.put_nowait(block)
         except queue.Full:
-            await run_in_threadpool(self.queue.put, chunk)
+            await run_in_threadpool(self.queue.put, block)
 
     def put_sync(self, chunk: bytes) -> None:
-        self.queue.put(chunk)
+        self._pending.append(chunk)
+        self._pending_size += len(chunk)
 
     def close(self) -> str:
+        if self._pending:
+            self.queue.put(b"".join(self._pending))
+            self._pending, self._pending_size = [], 0
         self.queue.put(None)
         self.thread.join()
         self.out.close()

@@ -221,3 +221,22 @@ def test_bad_state_filter_is_422(client: TestClient) -> None:
 def test_unknown_job_is_404_problem(client: TestClient) -> None:
     assert_problem(client.get("/v1/jobs/job_nothere"), 404)
     assert_problem(client.get("/v1/nothing"), 404)
+
+
+def test_multipart_and_raw_uploads_record_the_file_sha256(
+    client: TestClient, tmp_path: Path
+) -> None:
+    import hashlib
+
+    path = write_dx(tmp_path / "big.h5", shape=(40, 1, 8192))  # ~1.3 MB: several coalesced blocks
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    multipart = upload(client, path)
+    assert multipart.status_code == 201 and multipart.json()["sha256"] == digest
+    raw = client.post(
+        "/v1/datasets",
+        content=path.read_bytes(),
+        headers={"content-type": "application/x-hdf5", "x-filename": "../../evil name.h5"},
+    )
+    assert raw.status_code == 201, raw.text
+    assert raw.json()["sha256"] == digest and raw.json()["size"] == path.stat().st_size
+    assert raw.json()["filename"] == "evil_name.h5"  # no folders, portable characters only
