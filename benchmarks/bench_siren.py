@@ -31,6 +31,7 @@ import math
 import platform
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -117,6 +118,7 @@ def run_siren(
     settings: FitSettings,
     label: str,
     every: int = 250,
+    on_checkpoint: Callable[[list[dict[str, float]]], None] | None = None,
 ) -> dict[str, Any]:
     checkpoints: list[dict[str, float]] = []
 
@@ -126,6 +128,8 @@ def run_siren(
             point = {"iteration": state.iteration, "seconds": round(state.metrics["seconds"], 1)}
             checkpoints.append(point | quality(image, truth))
             print(f"    {label} {checkpoints[-1]}", flush=True)
+            if on_checkpoint is not None:
+                on_checkpoint(checkpoints)
         return False
 
     result = fit_siren(geometry, data, settings=settings, callback=on_report)
@@ -212,15 +216,24 @@ def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
     for key in args.phantoms:
         print(f"\n[table 1] {key} ({PHANTOMS[key]}) {args.size}^2", flush=True)
         data, truth = simulate(material_phantoms()[PHANTOMS[key]], geometry, 0.02)
-        rows = run_baselines(geometry, data, truth)
+        rows = [] if args.skip_baselines else run_baselines(geometry, data, truth)
         table[key] = {"rows": rows}
         save(results)
-        for lam in (LAMBDA, 0.0):
+        for lam in args.lambdas:
+            label = f"siren fast lam={lam:g}"
+
+            def partial(points: list[dict[str, float]], label: str = label, key: str = key) -> None:
+                table[key][f"partial {label}"] = list(points)
+                save(results)
+
             row = run_siren(
-                geometry, data, truth, replace(fast, lam=lam), f"siren fast lam={lam:g}"
+                geometry, data, truth, replace(fast, lam=lam), label, on_checkpoint=partial
             )
+            table[key].pop(f"partial {label}", None)
             rows.append(row)
             save(results)
+        if args.skip_baselines or len(rows) < 4:
+            continue
         tv_psnr = rows[1]["psnr"]
         sirt_seconds = rows[0]["seconds"]
         for row in rows:
@@ -320,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--iterations", type=int, default=None, help="override the fast preset")
     parser.add_argument("--eager", action="store_true", help="no torch.compile in Table 1")
+    parser.add_argument("--lambdas", nargs="+", type=float, default=[LAMBDA, 0.0])
+    parser.add_argument("--skip-baselines", action="store_true", help="SIREN rows only")
     parser.add_argument("--ablation-size", type=int, default=None)
     parser.add_argument("--ablation-iterations", type=int, default=None)
     parser.add_argument("--ablation-compiled", action="store_true")
