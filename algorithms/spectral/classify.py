@@ -1,8 +1,8 @@
 """Regions from the joint reconstruction, their (rho_e, Zeff), library matches and the screening decision.
 
-Segmentation (documented choice): 1-D k-means (``classes`` clusters, air the lowest) on the
-bin-mean LAC image, then 8-connected components per class; components under
-``min_region_pixels`` are dropped. Each region's LACs are averaged after eroding it by
+Segmentation (documented choice): the bin-mean LAC image thresholded at a physical level
+(0.05 /cm by default), then 8-connected components; components under ``min_region_pixels``
+are dropped (touching objects merge into one region: a known limit). Each region's LACs are averaged after eroding it by
 ``erosion`` pixels (away from blurred boundaries, the paper's "mean LAC over the region"), and
 their per-bin standard errors weight the SIMCAD fit. The decision is ``alarm``, ``clear`` or
 ``abort``, always with a reason.
@@ -21,47 +21,30 @@ from algorithms.spectral.materials import Material
 from algorithms.spectral.simcad import Calibration, estimate
 
 
-def kmeans_1d(values: np.ndarray, classes: int, iterations: int = 50) -> np.ndarray:
-    """Cluster centres (sorted, ascending) of a 1-D sample by Lloyd's algorithm from quantile seeds."""
-    v = np.asarray(values, dtype=np.float64).ravel()
-    centres = np.quantile(v, (np.arange(classes) + 0.5) / classes)
-    if classes == 2:  # air dominates a bag slice: seed with the extremes instead
-        centres = np.array([np.quantile(v, 0.05), np.quantile(v, 0.995)])
-    for _ in range(iterations):
-        edges = 0.5 * (centres[1:] + centres[:-1])
-        idx = np.searchsorted(edges, v)
-        new = np.array(
-            [v[idx == k].mean() if np.any(idx == k) else centres[k] for k in range(classes)]
-        )
-        if np.allclose(new, centres):
-            break
-        centres = np.sort(new)
-    return centres
-
-
 def segment_regions(
-    lac_images: np.ndarray, classes: int = 2, min_region_pixels: int = 20
+    lac_images_per_cm: np.ndarray, threshold: float = 0.05, min_region_pixels: int = 20
 ) -> np.ndarray:
-    """Labels (ny, nx) int32 of the objects in (bins, ny, nx) LAC images (0 = air/background)."""
-    if classes < 2:
-        raise ValueError(f"segmentation needs at least 2 classes, got {classes}")
-    mean_image = np.asarray(lac_images, dtype=np.float64).mean(axis=0)
-    centres = kmeans_1d(mean_image, classes)
-    edges = 0.5 * (centres[1:] + centres[:-1])
-    cls = np.searchsorted(edges, mean_image)
+    """Labels (ny, nx) int32 of the objects in (bins, ny, nx) LAC images in 1/cm (0 = air).
+
+    Foreground: the bin-mean LAC above ``threshold`` (1/cm; air is ~0.0002, the lightest
+    library material ~0.1, so 0.05 sits clear of both and of sparse-view streaks); objects are
+    its 8-connected components of at least ``min_region_pixels`` pixels, labelled in raster order.
+    A fixed physical threshold, not k-means: a bag with metal would otherwise pull a two-class
+    split above the light liquids.
+    """
+    if not threshold > 0:
+        raise ValueError(f"the segmentation threshold must be positive, got {threshold!r}")
+    mean_image = np.asarray(lac_images_per_cm, dtype=np.float64).mean(axis=0)
+    components, count = ndimage.label(mean_image > threshold, structure=np.ones((3, 3), bool))
     labels = np.zeros(mean_image.shape, dtype=np.int32)
-    next_label = 1
-    structure = np.ones((3, 3), dtype=bool)
-    for k in range(1, classes):
-        components, count = ndimage.label(cls == k, structure=structure)
-        if count == 0:
-            continue
-        sizes = np.bincount(components.ravel(), minlength=count + 1)
-        for comp in range(1, count + 1):
-            if sizes[comp] >= min_region_pixels:
-                labels[components == comp] = next_label
-                next_label += 1
-    return labels
+    if count == 0:
+        return labels
+    sizes = np.bincount(components.ravel(), minlength=count + 1)
+    keep = np.flatnonzero(sizes >= min_region_pixels)
+    keep = keep[keep > 0]
+    lookup = np.zeros(count + 1, dtype=np.int32)
+    lookup[keep] = np.arange(1, keep.size + 1, dtype=np.int32)
+    return lookup[components]
 
 
 def circular_mask(shape: tuple[int, int], center: tuple[float, float], radius: float) -> np.ndarray:

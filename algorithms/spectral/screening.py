@@ -133,11 +133,11 @@ def classify_scan(
     library: list[Material],
     rules: dict[str, Any],
     *,
-    classes: int = 2,
+    threshold: float = 0.05,
     erosion: int = 2,
 ) -> tuple[list[dict[str, Any]], dict[str, Any], np.ndarray]:
     """Segment, estimate and decide: (regions, decision, labels)."""
-    labels = segment_regions(images_per_cm, classes, int(rules.get("min_region_pixels", 20)))
+    labels = segment_regions(images_per_cm, threshold, int(rules.get("min_region_pixels", 20)))
     regions, decision = classify_regions(
         images_per_cm, labels, calibration, library, rules, erosion
     )

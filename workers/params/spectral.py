@@ -91,8 +91,8 @@ class SpectralParams(_Reconstruction):
             description="calibration.json path (command line) or calibration id (service)",
         ),
     ]
-    classes: Annotated[int, Field(ge=2, le=16)] = Field(
-        2, description="k-means classes of the bin-mean image (air is the lowest)"
+    threshold: Annotated[float, Field(gt=0.0, le=100.0)] = Field(
+        0.05, description="objects: bin-mean LAC above this (1/cm), then connected components"
     )
     min_region_pixels: Annotated[int, Field(ge=1, le=1_000_000)] | None = Field(
         None, description="smallest region classified (default: the rules' value, 20)"

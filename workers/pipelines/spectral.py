@@ -203,7 +203,7 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         labels = np.zeros(images.shape[1:], dtype=np.int32)
     else:
         regions, decision, labels = classify_scan(
-            images, calibration, library, rules, classes=params.classes, erosion=params.erosion
+            images, calibration, library, rules, threshold=params.threshold, erosion=params.erosion
         )
     per_unit = images / per_cm_factor(geometry.units)
     mean_image = per_unit.mean(axis=0)
