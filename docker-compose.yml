@@ -66,6 +66,13 @@ services:
   worker-cpu:
     <<: *tomoseg
     command: ["tomoseg", "worker", "--queues", "cpu", "--concurrency", "1", "--name", "cpu@%h"]
+    healthcheck: &worker-health
+      # A worker that stopped consuming (seen after Redis reconnects) fails this and is restarted
+      # by the orchestrator (or an autoheal sidecar).
+      test: ["CMD-SHELL", "celery -A workers.celery_worker inspect ping -d cpu@$$HOSTNAME --timeout 10"]
+      interval: 60s
+      timeout: 20s
+      retries: 3
     environment:
       <<: *tomoseg-env
       OMP_NUM_THREADS: "4"
@@ -74,6 +81,9 @@ services:
     <<: *tomoseg
     profiles: ["gpu"]
     command: ["tomoseg", "worker", "--queues", "gpu", "--concurrency", "1", "--name", "gpu@%h"]
+    healthcheck:
+      <<: *worker-health
+      test: ["CMD-SHELL", "celery -A workers.celery_worker inspect ping -d gpu@$$HOSTNAME --timeout 10"]
     deploy:
       resources:
         reservations:
