@@ -325,6 +325,19 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     )
 
 
+def part_compile(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    """Eager against torch.compile, back to back: the paper's step and the fast preset's."""
+    rows = results.setdefault("compile", [])
+    for samples, batch in ((256, 512), (48, 1024)):
+        eager = time_per_iteration(128, samples, batch)
+        compiled = time_per_iteration(128, samples, batch, compiled=True)
+        rows.append(
+            {"width": 128, "samples": samples, "batch": batch, "eager": eager, "compiled": compiled}
+        )
+        print(f"    {rows[-1]} speed-up {eager / compiled:.2f}", flush=True)
+        save(results)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="128^2, fine phantom, short fits")
@@ -366,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
         part_table1(args, results)
     if "ablation" in args.parts:
         part_ablation(args, results)
+    if "compile" in args.parts:
+        part_compile(args, results)
     save(results)
     return 0
 
