@@ -339,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         "sigma": 0.05,
         "quick": args.quick,
     }
-    lam = {"linf_vtv": 1.0, "tnv": 1.0, "tv": 3.0, "sirt": 1.0}
+    lam = {"linf_vtv": 0.3, "tnv": 10.0, "tv": 10.0, "sirt": 1.0, **(args.lambdas or {})}
     if "quality" not in skip:
         print(
             "== reconstruction quality (mean correlation over 15 bins, sigma 0.05) ==", flush=True
@@ -361,9 +361,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"== speed: {args.speed_size}^2, 15 bins, 7 projections ==", flush=True)
         results["speed"] = speed(args.speed_size, size, 7, lam, 5 if args.quick else 10, 1e-3)
     _print_tables(results)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=1, default=float))
-    print(f"wrote {RESULTS}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1, default=float))
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -135,3 +135,15 @@ def test_decision_aborts_on_bin_mismatch_and_clears_without_threats(calibration_
     regions, decision = classify_regions(images, labels, cal, library, rules)
     assert len(regions) == 1 and regions[0]["match"]["material"].startswith("Water")
     assert decision["decision"] == "clear"
+
+
+def test_segmentation_keeps_light_objects_beside_metal():
+    yy, xx = np.mgrid[0:40, 0:40]
+    mean = np.zeros((40, 40))
+    mean[(yy - 10) ** 2 + (xx - 10) ** 2 <= 25] = 1.2  # aluminium-like
+    mean[(yy - 28) ** 2 + (xx - 28) ** 2 <= 25] = 0.12  # silicon powder / light liquid
+    mean[2, 35] = 0.5  # a single-pixel streak is not an object
+    labels = segment_regions(np.stack([mean, mean]))
+    assert labels.max() == 2 and labels[10, 10] != labels[28, 28] and labels[2, 35] == 0
+    with pytest.raises(ValueError, match="threshold"):
+        segment_regions(np.stack([mean]), threshold=0.0)
