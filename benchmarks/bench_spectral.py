@@ -322,6 +322,13 @@ def main(argv: list[str] | None = None) -> int:
         "--cap", type=int, default=None, help="cap on the iterations (default Table 1)"
     )
     parser.add_argument("--speed-size", type=int, default=256)
+    parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON path")
+    parser.add_argument(
+        "--lambdas",
+        type=json.loads,
+        default=None,
+        help="JSON {method: lambda} if quality is skipped",
+    )
     parser.add_argument(
         "--skip",
         default="",

@@ -13,8 +13,9 @@ VERSION = "1.0.0"
 Regularizer = Literal["linf_vtv", "tnv", "tv", "sirt"]
 
 # lambda per regulariser when none is given: the best mean-correlation weights of our benchmark
-# (benchmarks/bench_spectral.py, 7 projections, sigma = 0.05); SIRT ignores it.
-DEFAULT_LAMBDA: dict[str, float] = {"linf_vtv": 30.0, "tnv": 30.0, "tv": 30.0, "sirt": 1.0}
+# (benchmarks/bench_spectral.py, 7 projections, sigma = 0.05, line integrals of LACs per mm);
+# the paper's values (30, 150, 16) belong to its own data scaling. SIRT ignores it.
+DEFAULT_LAMBDA: dict[str, float] = {"linf_vtv": 0.3, "tnv": 10.0, "tv": 10.0, "sirt": 1.0}
 
 
 class RegionOfInterest(BaseModel):
