@@ -285,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="64^2, fewer iterations and noise levels")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip", nargs="*", default=[], choices=["single", "coreshell", "speed"])
+    ap.add_argument("--noise", nargs="*", type=float, help="noise levels of the single objects")
+    ap.add_argument("--out", type=Path, default=RESULTS, help="results file")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     results: dict[str, Any] = {
@@ -303,13 +305,13 @@ def main(argv: list[str] | None = None) -> int:
             flush=True,
         )
     if "single" not in args.skip:
-        noises = [0.0, 0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4]
+        noises = args.noise or ([0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4])
         results["single"] = single_objects(args.quick, noises)
     if "coreshell" not in args.skip:
         results["core_shell"] = core_shell_case(args.quick)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=1, default=float))
-    print(f"wrote {RESULTS}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(results, indent=1, default=float))
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -61,6 +61,9 @@ class ShapeOptions:
     remesh_at: tuple[int, ...] = (60, 120, 180)
     target_faces: int = 20000  # after the first remesh (the paper's final meshes: 18-21k)
     estimate_attenuation: bool = True
+    # Re-fit the attenuations by least squares on the current mesh every n iterations until the
+    # learning rate is halved (0 = never): Adam's ~lr-sized steps on mu lag far behind the shape.
+    attenuation_refit_every: int = 10
     attenuations: tuple[float, ...] | None = None  # initial mu per label >= 1 (geometry units)
     max_candidates: int = 1_000_000
 
@@ -207,6 +210,21 @@ def reconstruct_shape(
             var, system, v_opt = new_vertex_optimiser(x)
             if pairs:
                 events.append(_check_nesting(parts, pairs, it - 1))
+
+        if (
+            opt.estimate_attenuation
+            and opt.attenuation_refit_every
+            and it > 1
+            and it <= opt.lr_halve_at
+            and (it - 1) % opt.attenuation_refit_every == 0
+        ):
+            x_now = vertices_of(var, system).detach()
+            refit = _least_squares_attenuations(
+                project, x_now, y, n_labels, dev, dtype, fallback=None
+            )
+            if refit is not None:
+                with torch.no_grad():
+                    mu_free.copy_(torch.as_tensor(refit[1:], dtype=dtype, device=dev))
 
         t0 = time.perf_counter()
         v_opt.zero_grad(set_to_none=True)

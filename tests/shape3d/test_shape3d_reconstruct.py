@@ -79,7 +79,10 @@ def test_sphere_template_fits_an_ellipsoid_and_its_attenuation():
     v, f = icosphere(1.0, 4)
     v = v * np.array([0.6, 0.45, 0.5])
     data = raycast_mesh(v, f, 1.5, geo, supersample=2)
-    opt = ShapeOptions(iterations=60, remesh_at=(), learning_rate=0.02, lr_halve_at=50, edge=1.0)
+    # Coarse template, coarse detector: the paper's beta = 4 (tuned for ~20k faces) would shrink it.
+    opt = ShapeOptions(
+        iterations=60, remesh_at=(), learning_rate=0.02, lr_halve_at=50, edge=1.0, laplacian=0.0
+    )
     res = reconstruct_shape(data, geo, opt)
     rec = res.convergence
     assert rec[-1]["residual"] < 0.3 * rec[0]["residual"]
@@ -93,7 +96,9 @@ def test_nested_template_recovers_core_and_shell_volumes_at_limited_tilt():
     parts = core_shell(3)
     geo = _geometry(32, np.arange(-72, 73, 6.0))
     data = sum(
-        raycast_mesh(p.vertices, p.faces, {1: 1.0, 2: 1.5}[p.inside], geo, supersample=2)
+        raycast_mesh(
+            p.vertices, p.faces, {1: 1.0, 2: 1.5}[p.inside], geo, supersample=2
+        )  # jumps: core mu 2.5
         for p in parts
     )
     opt = ShapeOptions(template="nested", iterations=100, remesh_at=(), edge=1.0)
