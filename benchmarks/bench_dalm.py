@@ -232,14 +232,15 @@ def report(summary: list[dict], rows: list[dict]) -> None:
             f"TV {s['TV']['seconds_median']:.1f}, DALM {s['DALM']['seconds_median']:.1f} "
             f"(DALM / SART x{s['dalm_time_ratio_to_sart']:.2f})"
         )
-    for r in rows:
-        if r["phantom"] == "foam" and r["eta"] == 0.0:
+    for r in sorted(rows, key=lambda row: row["eta"]):
+        if r["phantom"] == "foam":
             t, mesh = r["DALM"]["timings"], r["DALM"]["mesh"]
             print(
-                f"Table II (foam, l1 = 4): initialisation {t['initialisation']:.1f} s, projection and "
+                f"Table II (foam, eta {r['eta']:.2f}, l1 = 4): initialisation {t['initialisation']:.1f} s, projection and "
                 f"estimates {t['projection_and_estimates']:.1f} s, deformation {t['deformation']:.1f} s, "
                 f"total {t['total']:.1f} s ({r['DALM']['iterations']} iterations); mesh {mesh}"
             )
+            break
 
 
 def merge(paths: list[Path], out: Path) -> None:

@@ -99,10 +99,10 @@ def test_alm_projection_agrees_with_image_projector_on_fine_raster(rng):
         det_count=48,
         volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
     )
-    fine_grid = VolumeGrid(shape=(4 * n, 4 * n), voxel_size=(0.25, 0.25))
+    fine_grid = VolumeGrid(shape=(2 * n, 2 * n), voxel_size=(0.5, 0.5))
     fine = Parallel2D(angles=coarse.angles, det_count=48, volume=fine_grid)
     op = make_projector(fine)
-    image = torch.as_tensor(alm.image((4 * n, 4 * n)))
+    image = torch.as_tensor(alm.image((2 * n, 2 * n), supersample=4))
     by_image = op.forward(image).numpy().astype(np.float64)
     by_mesh, _ = project_alm(alm, DetectorModel.from_geometry(coarse))
     rel = np.linalg.norm(by_image - by_mesh) / np.linalg.norm(by_mesh)
