@@ -19,6 +19,7 @@ import torch
 import torch.nn.functional as F  # noqa: N812 - the usual alias
 
 from algorithms.geometry import Geometry
+from algorithms.operators._sparse import single_thread_if_small
 from algorithms.operators.base import LinearOperator, resolve_device
 from algorithms.rays import ray_bundle
 
@@ -53,6 +54,7 @@ class RayDrivenProjector(LinearOperator):
         n_r, n_c = (1, self.range_shape[1]) if flat else self.range_shape[1:]
         self._data_shape = (n_a, n_r, n_c)
         planes = max(self._vol_shape[1:])
+        self._work = n_a * n_r * n_c * planes * 4  # bilinear taps per call and batch item
         self._angles_per_chunk = max(1, _SAMPLES_PER_CHUNK // (n_r * n_c * planes))
         self._chunks: dict[int, tuple[_RayGroup, ...]] = {}
         self._cache_chunks = n_a * n_r * n_c * planes <= 4 * _SAMPLES_PER_CHUNK
@@ -91,6 +93,15 @@ class RayDrivenProjector(LinearOperator):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         vol, batch = self._check(x, self.domain_shape, self._vol_shape)
+        with single_thread_if_small(self._work * vol.shape[0], self.device):
+            return self._forward(vol, batch)
+
+    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
+        proj, batch = self._check(y, self.range_shape, self._data_shape)
+        with single_thread_if_small(self._work * proj.shape[0], self.device):
+            return self._adjoint(proj, batch)
+
+    def _forward(self, vol: torch.Tensor, batch: tuple) -> torch.Tensor:
         b = vol.shape[0]
         n_a, n_r, n_c = self._data_shape
         # planes as the batch axis of a 2D grid_sample: (ny, b, nz, nx) and (nx, b, nz, ny)
@@ -108,8 +119,7 @@ class RayDrivenProjector(LinearOperator):
                 out[:, offset + group.index] = samples.sum(dim=0)[..., 0] * group.weight
         return out.reshape(*batch, *self.range_shape)
 
-    def adjoint(self, y: torch.Tensor) -> torch.Tensor:
-        proj, batch = self._check(y, self.range_shape, self._data_shape)
+    def _adjoint(self, proj: torch.Tensor, batch: tuple) -> torch.Tensor:
         b = proj.shape[0]
         nz, ny, nx = self._vol_shape
         n_a, n_r, n_c = self._data_shape

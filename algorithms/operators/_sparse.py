@@ -5,7 +5,8 @@ from __future__ import annotations
 import threading
 import warnings
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -58,11 +59,32 @@ def to_torch_csr(matrix: sp.csr_matrix, device: torch.device) -> torch.Tensor:
     return tensor.to(device)
 
 
+SMALL_WORK = 1 << 21  # multiply-adds below which one CPU thread beats a parallel region
+
+
+@contextmanager
+def single_thread_if_small(work: int, device: torch.device) -> Iterator[None]:
+    """Run small CPU kernels on one thread: a parallel region costs more than it saves there,
+    and on an oversubscribed machine each one can wait a scheduler time slice (measured: 20 ms
+    per call for a 10k-entry mat-vec with 2 threads under load, 0.02 ms with one)."""
+    threads = torch.get_num_threads()
+    if device.type != "cpu" or work >= SMALL_WORK or threads == 1:
+        yield
+        return
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def csr_apply(matrix: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """``matrix @ x`` for x of shape (n,) or (n, k), float32."""
-    if x.ndim == 1:
-        return torch.mv(matrix, x)
-    return torch.mm(matrix, x.contiguous())
+    columns = 1 if x.ndim == 1 else x.shape[1]
+    with single_thread_if_small(matrix._nnz() * columns, matrix.device):
+        if x.ndim == 1:
+            return torch.mv(matrix, x)
+        return torch.mm(matrix, x.contiguous())
 
 
 class SparseProjector(LinearOperator):
