@@ -12,6 +12,7 @@ from typing import Any, BinaryIO
 
 from fastapi import Request
 from fastapi.concurrency import run_in_threadpool
+from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
 
 from service.errors import Problem
@@ -191,6 +192,8 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
         parser.finalize()
         for piece in pending:
             writer.put_sync(piece)
+    except MultipartParseError as exc:
+        raise Problem(400, f"malformed multipart body: {exc}") from exc
     finally:
         digest = writer.close()
     if not seen_file and not got.filename:

@@ -240,3 +240,15 @@ def test_multipart_and_raw_uploads_record_the_file_sha256(
     assert raw.status_code == 201, raw.text
     assert raw.json()["sha256"] == digest and raw.json()["size"] == path.stat().st_size
     assert raw.json()["filename"] == "evil_name.h5"  # no folders, portable characters only
+
+
+def test_malformed_multipart_is_400(client: TestClient, settings: Settings) -> None:
+    boundary = "a222103b9b30b1f9e8be6882ecedb1d2"
+    body = f"--{boundary}\r\n[]--{boundary}--\r\n".encode()
+    response = client.post(
+        "/v1/datasets",
+        content=body,
+        headers={"content-type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert_problem(response, 400, "malformed multipart")
+    assert_nothing_stored(client, settings)

@@ -35,7 +35,9 @@ def _lifespan() -> Iterator[None]:
 
 @pytest.mark.slow
 @schema.parametrize()
-@hypothesis_settings(max_examples=8, deadline=None, suppress_health_check=list(HealthCheck))
+@hypothesis_settings(
+    max_examples=8, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck)
+)
 def test_no_input_makes_a_5xx(case: schemathesis.Case) -> None:
     response = case.call()
     assert response.status_code < 500, (
