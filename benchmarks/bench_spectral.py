@@ -76,6 +76,10 @@ def _iters(method: str, n_proj: int, cap: int | None) -> int:
     return n if cap is None else min(n, cap)
 
 
+METHODS_RUN = ["sirt", "tv", "tnv", "linf_vtv"]
+SINGLE_LAMBDA: dict[str, float] | None = None  # --grid single: only these lambdas
+
+
 def quality(size: int, projections: list[int], cap: int | None, sigma: float) -> dict[str, Any]:
     """Mean correlation over bins per method at its best lambda, and the L-curve's pick."""
     ph = _phantom_set("test", size)[0]
@@ -83,8 +87,10 @@ def quality(size: int, projections: list[int], cap: int | None, sigma: float) ->
     out: dict[str, Any] = {}
     for n_proj in projections:
         row: dict[str, Any] = {}
-        for method in ["sirt", "tv", "tnv", "linf_vtv"]:
+        for method in METHODS_RUN:
             lams = [1.0] if method == "sirt" else LAMBDAS[method]
+            if SINGLE_LAMBDA is not None:
+                lams = [SINGLE_LAMBDA[method]]
             sweep = []
             for lam in lams:
                 it = _iters(method, n_proj, cap)
@@ -131,7 +137,7 @@ def noisy_bins(
     centres = bin_centers(ph.edges_kev)
     bad = [int(np.argmin(np.abs(centres - e))) for e in NOISY_BINS_KEV]
     out: dict[str, Any] = {"bins": bad, "sigma": sigma_bad}
-    for method in ["tv", "tnv", "linf_vtv"]:
+    for method in [m for m in ["tv", "tnv", "linf_vtv"] if m in METHODS_RUN]:
         it = _iters(method, n_proj, cap)
         res, _, _ = _recon(
             ph, n_proj, method, lam[method], it, 0.05, seed=7, bin_sigma={b: sigma_bad for b in bad}
@@ -157,7 +163,7 @@ def classification(
     cal_set, test_set = _phantom_set("calibration", size), _phantom_set("test", size)
     factor = per_cm_factor("mm")
     out: dict[str, Any] = {}
-    for method in ["sirt", "tv", "tnv", "linf_vtv"]:
+    for method in METHODS_RUN:
         it = _iters(method, n_proj, cap)
         scans = []
         for k, ph in enumerate(cal_set):
@@ -322,6 +328,10 @@ def main(argv: list[str] | None = None) -> int:
         "--cap", type=int, default=None, help="cap on the iterations (default Table 1)"
     )
     parser.add_argument("--speed-size", type=int, default=256)
+    parser.add_argument("--methods", default="sirt,tv,tnv,linf_vtv", help="comma list of methods")
+    parser.add_argument(
+        "--grid", choices=["sweep", "single"], default="sweep", help="lambda sweep or one lambda"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON path")
     parser.add_argument(
         "--lambdas",
@@ -340,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
     cap = args.cap if args.cap is not None else (100 if args.quick else None)
     projections = [7, 12] if args.quick else [7, 12, 36]
     skip = set(filter(None, args.skip.split(",")))
+    global METHODS_RUN, SINGLE_LAMBDA  # noqa: PLW0603 - command-line switches of a script
+    METHODS_RUN = [m for m in ["sirt", "tv", "tnv", "linf_vtv"] if m in args.methods.split(",")]
     results: dict[str, Any] = {
         "size": size,
         "iteration_cap": cap,
@@ -347,14 +359,14 @@ def main(argv: list[str] | None = None) -> int:
         "quick": args.quick,
     }
     lam = {"linf_vtv": 0.3, "tnv": 10.0, "tv": 10.0, "sirt": 1.0, **(args.lambdas or {})}
+    if args.grid == "single":
+        SINGLE_LAMBDA = dict(lam)
     if "quality" not in skip:
         print(
             "== reconstruction quality (mean correlation over 15 bins, sigma 0.05) ==", flush=True
         )
         results["quality"] = quality(size, projections, cap, 0.05)
-        lam = {
-            m: results["quality"]["7"][m]["best_lambda"] for m in ["linf_vtv", "tnv", "tv", "sirt"]
-        }
+        lam.update({m: results["quality"]["7"][m]["best_lambda"] for m in METHODS_RUN})
     if "noisy" not in skip:
         print("== two very noisy bins (sigma 1.5 at 48.7 and 101.6 keV) ==", flush=True)
         results["noisy_bins"] = noisy_bins(size, 12 if args.quick else 36, cap, lam, 1.5)
@@ -384,7 +396,10 @@ def _print_tables(results: dict[str, Any]) -> None:
         for n_proj, row in results["quality"].items():
             print(
                 f"  {n_proj:>3s} projections                          "
-                + "  ".join(f"{row[m]['cc']:.4f}" for m in ["sirt", "tv", "tnv", "linf_vtv"])
+                + "  ".join(
+                    f"{row[m]['cc']:.4f}" if m in row else "   -  "
+                    for m in ["sirt", "tv", "tnv", "linf_vtv"]
+                )
             )
     if "classification" in results:
         print("\nclassification, 7 projections      ours |d rho_e| / |d Zeff| %    paper")
