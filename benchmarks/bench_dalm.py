@@ -107,6 +107,7 @@ def table_i(n: int, phantoms: list[str], etas: list[float]) -> list[dict]:
     for name in phantoms:
         for eta in etas:
             sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+            assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
             materials = len(sim.attenuations)
             truth = sim.volume
             base = run_baselines(geometry, sim.data, materials)
@@ -146,6 +147,7 @@ def limited_angle(n: int, name: str, ranges: list[float]) -> list[dict]:
     for half in ranges:
         geometry = parallel(n, 30, -half, half)
         sim = simulate_dataset(phantom, geometry, noise=0.0, seed=0)
+        assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
         res = dalm(sim.data, geometry, DALMParams(materials=materials))
@@ -170,6 +172,7 @@ def fan_beam(n: int, phantoms: list[str], eta: float) -> list[dict]:
     assert isinstance(geometry, Fan2D)
     for name in phantoms:
         sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+        assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
         res = dalm(sim.data, geometry, DALMParams(materials=materials))
