@@ -99,9 +99,9 @@ def interface_forces(
     junctions (three or more labels) get the resultant of their edges' normals. lambda * kappa N
     is the discrete length gradient: the sum over interface edges of the unit vectors leaving the
     vertex over half their summed length (Frenet curvature for two edges, Young's balance at
-    junctions). Each edge's push is divided by its jump squared (a diagonal preconditioner: the
-    residual becomes a chord-length error) and ``scale`` = 1 / angles averages over angles, so
-    tau and lambda are unit-free and every interface moves at the same rate.
+    junctions). Each edge's push is (mu_l - mu_k) R_v / (|mu_l - mu_k| mu_max) (a diagonal
+    preconditioner: the residual becomes a chord-length error in units of the largest
+    attenuation) and ``scale`` = 1 / angles averages over angles, so tau and lambda are unit-free.
     Returns (vertex indices, displacements (K, 2), mean |displacement| before tau)."""
     edges, left, right = interface if interface is not None else alm.interface_edges()
     inner = right >= 0
