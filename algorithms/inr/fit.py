@@ -58,13 +58,13 @@ class FitSettings:
 
 
 # The CPU preset (measured in benchmarks/bench_siren.py, docs/siren.md): fewer stratified samples,
-# a 10x larger learning rate with cosine decay, and larger batches reach the paper preset's
-# quality in a fraction of the network evaluations.
+# a 10x larger learning rate with cosine decay and larger batches cut the network evaluations;
+# λ = 1e-4 beat 5e-4 and 0 in PSNR on the 512² fine-structure phantom (the paper's Fig. 4 agrees).
 PRESETS: dict[str, FitSettings] = {
     "paper": FitSettings(),
     "fast": FitSettings(
         iterations=1500,
-        lam=5e-4,
+        lam=1e-4,
         batch_size=1024,
         samples=48,
         learning_rate=1e-3,

@@ -46,7 +46,8 @@ def test_siren_params_presets_and_bounds():
     entry = get_entry("siren")
     assert entry.params is SirenParams and entry.pipeline == "workers.pipelines.siren:run"
     preset, settings = resolve_settings(SirenParams())
-    assert preset == "fast" and settings.stratified
+    assert preset == "fast" and settings.stratified and settings.lam == 1e-4
+    assert resolve_settings(SirenParams(preset="paper"))[1].lam == 5e-4  # paper C Table 1
     preset, settings = resolve_settings(
         SirenParams.model_validate({"preset": "paper", "lambda": 0.0, "iterations": 7})
     )

@@ -16,8 +16,8 @@ class SirenParams(AlgorithmParams):
 
     ``preset`` fills every optimisation field left unset: ``paper`` is paper C §3.1 (4500
     iterations, λ = 5e-4, B = 512 rays, N = 256 mid-point samples, Adam lr 1e-4); ``fast`` is the
-    CPU preset (1500 iterations, B = 1024, N = 48 stratified samples, lr 1e-3 with cosine decay,
-    torch.compile). Without a preset: ``fast`` on the CPU, ``paper`` on CUDA.
+    CPU preset (1500 iterations, λ = 1e-4, B = 1024, N = 48 stratified samples, lr 1e-3 with
+    cosine decay, torch.compile). Without a preset: ``fast`` on the CPU, ``paper`` on CUDA.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
