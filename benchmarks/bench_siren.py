@@ -12,7 +12,7 @@ long run that is stopped keeps what it measured).
   (thin bars and specks, like Phantom 2), ``foam``.
 - Table 1: SIRT x100 (non-negative), TV (PDHG, 200 iterations; λ swept over 0.5, 1, 2 times
   the recon benchmark's noise rule and the best PSNR kept: an oracle-tuned baseline), SIREN with
-  the ``fast`` preset at λ = 0 and λ = 5e-4 (the paper's value for Phantoms 1-2). PSNR/SSIM of the
+  the ``fast`` preset at λ = 1e-4 (its default), 5e-4 (the paper's Table 1 value) and 0. PSNR/SSIM of the
   SIREN are recorded every 250 iterations with the wall time, giving the time and iterations to
   reach the target (PSNR >= TV + 1 dB and SSIM >= 0.93).
 - Tables 2-3 (noise-free data, fine-structure phantom): width 32-512 at N = 256 and N = 64-1024 at
@@ -241,7 +241,7 @@ def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
         table[key]["target"] = {
             "tv_psnr_plus_1db": tv_psnr + 1.0,
             "reached_at": time_to_target(rows[2], tv_psnr),
-            "siren_lam_ahead_of_lam0": rows[2]["psnr"] > rows[3]["psnr"],
+            "siren_lam_ahead_of_lam0": rows[2]["psnr"] > rows[-1]["psnr"],
         }
         save(results)
         print_table(
@@ -346,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--iterations", type=int, default=None, help="override the fast preset")
     parser.add_argument("--eager", action="store_true", help="no torch.compile in Table 1")
-    parser.add_argument("--lambdas", nargs="+", type=float, default=[LAMBDA, 0.0])
+    parser.add_argument("--lambdas", nargs="+", type=float, default=[1e-4, LAMBDA, 0.0])
     parser.add_argument("--skip-baselines", action="store_true", help="SIREN rows only")
     parser.add_argument("--ablation-size", type=int, default=None)
     parser.add_argument("--ablation-iterations", type=int, default=None)
