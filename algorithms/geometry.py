@@ -27,6 +27,13 @@ def _positive(name: str, value: float) -> None:
         raise ValueError(f"{name} must be a positive finite number, got {value!r}")
 
 
+def _check_distances(source_origin: float, origin_detector: float) -> None:
+    """Source and detector distances of a divergent-beam geometry."""
+    _positive("source_origin", source_origin)
+    if not np.isfinite(origin_detector) or origin_detector < 0:
+        raise ValueError(f"origin_detector must be >= 0, got {origin_detector!r}")
+
+
 @dataclass(frozen=True, kw_only=True)
 class VolumeGrid:
     """Reconstruction grid: ``shape`` (ny, nx) or (nz, ny, nx), ``voxel_size`` per axis in the same order."""
@@ -177,9 +184,7 @@ class Fan2D(_Flat2D):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _positive("source_origin", self.source_origin)
-        if not np.isfinite(self.origin_detector) or self.origin_detector < 0:
-            raise ValueError(f"origin_detector must be >= 0, got {self.origin_detector!r}")
+        _check_distances(self.source_origin, self.origin_detector)
 
     @property
     def magnification(self) -> float:
@@ -261,9 +266,7 @@ class Cone3D(_Flat3D):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        _positive("source_origin", self.source_origin)
-        if not np.isfinite(self.origin_detector) or self.origin_detector < 0:
-            raise ValueError(f"origin_detector must be >= 0, got {self.origin_detector!r}")
+        _check_distances(self.source_origin, self.origin_detector)
 
     @property
     def magnification(self) -> float:
