@@ -7,9 +7,12 @@ same run (the machine is shared and noisy):
 
 1. submit -> running: POST /v1/jobs until the job's ``started`` time, local executor and Celery;
    baseline: the median round trip of GET /healthz on the same server.
-2. GET /v1/jobs/{id} at 200 requests/s from a second process: p50 / p99 latency.
+2. GET /v1/jobs/{id} at 200 requests/s from a second process: p50 / p99 latency. Open loop from
+   an asyncio process with keep-alive sockets and pre-built requests (an 8-thread httpx client
+   spent more CPU than the server on the 2 cores and its own GIL waits showed up as the p99).
 3. upload: a Data Exchange file of 2 GB (256 MB with --quick) as multipart and as a raw body;
-   throughput and the server's resident memory growth; baseline: copying the file on local disk.
+   throughput (median of 3 interleaved runs each) and the server's resident memory growth;
+   baseline: copying the file on local disk (median of 3).
 4. scale-out: a parallel3d SIRT job split into slabs, run by 1 and by 2 Celery workers.
 """
 
@@ -198,28 +201,58 @@ def bench_latency(stack: Stack, dataset_id: str, jobs: int) -> dict[str, Any]:
 
 
 LOAD_SCRIPT = r"""
-import json, sys, threading, time, httpx
+# Open loop, asyncio, raw keep-alive sockets, pre-built request bytes: the client adds ~50 us of
+# Python per request instead of an httpx stack per thread, so the numbers are the server's.
+# Request i is due at start + i / rate whatever the earlier ones took; its latency is counted from
+# send (``lat``) and, stricter, from that due time (``late``: also charged any wait for a free
+# connection and the generator's own wake-up delay).
+import asyncio, json, sys, time
+from urllib.parse import urlsplit
 base, job, rate, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3]), float(sys.argv[4])
-n, threads = int(rate * seconds), 8
-lat = [0.0] * n
-clients = [httpx.Client(base_url=base, timeout=10) for _ in range(threads)]
-for c in clients:
-    c.get(f"/v1/jobs/{job}")
-start = time.perf_counter() + 0.1
-def run(k):
-    # Open loop: request i is sent at start + i / rate whatever the earlier ones took.
-    for i in range(k, n, threads):
-        delay = start + i / rate - time.perf_counter()
-        if delay > 0:
-            time.sleep(delay)
+n, conns = int(rate * seconds), 16
+url = urlsplit(base)
+req = f"GET /v1/jobs/{job} HTTP/1.1\r\nHost: {url.netloc}\r\nAccept: application/json\r\n\r\n".encode()
+
+async def one(reader, writer):
+    writer.write(req)
+    head = await reader.readuntil(b"\r\n\r\n")
+    status = int(head[9:12])
+    length = 0
+    for line in head.split(b"\r\n")[1:]:
+        if line[:15].lower() == b"content-length:":
+            length = int(line[15:])
+    await reader.readexactly(length)
+    return status
+
+async def main():
+    pool = asyncio.Queue()
+    for _ in range(conns):
+        r, w = await asyncio.open_connection(url.hostname, url.port)
+        assert await one(r, w) == 200
+        pool.put_nowait((r, w))
+    lat = [0.0] * n
+    loop = asyncio.get_running_loop()
+    late = [0.0] * n
+    async def fire(i, due):
+        conn = await pool.get()
         t0 = time.perf_counter()
-        assert clients[k].get(f"/v1/jobs/{job}").status_code == 200
-        lat[i] = time.perf_counter() - t0
-workers = [threading.Thread(target=run, args=(k,)) for k in range(threads)]
-for w in workers: w.start()
-for w in workers: w.join()
-achieved = n / (time.perf_counter() - start)
-print(json.dumps({"lat": lat, "achieved_rps": achieved}))
+        assert await one(*conn) == 200
+        t1 = time.perf_counter()
+        lat[i], late[i] = t1 - t0, t1 - due
+        pool.put_nowait(conn)
+    start = time.perf_counter() + 0.1
+    tasks = []
+    for i in range(n):
+        due = start + i / rate
+        delay = due - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        tasks.append(asyncio.create_task(fire(i, due)))
+    await asyncio.gather(*tasks)
+    achieved = n / (time.perf_counter() - start)
+    print(json.dumps({"lat": lat, "late": late, "achieved_rps": achieved}))
+
+asyncio.run(main())
 """
 
 
@@ -238,6 +271,9 @@ def bench_get_load(stack: Stack, job_id: str, seconds: float) -> dict[str, Any]:
         "achieved_rps": data["achieved_rps"],
         "p50_ms": 1e3 * float(np.percentile(lat, 50)),
         "p99_ms": 1e3 * float(np.percentile(lat, 99)),
+        "max_ms": 1e3 * float(lat.max()),
+        "p99_from_schedule_ms": 1e3 * float(np.percentile(np.asarray(data["late"]), 99)),
+        "client": "asyncio open loop, 16 keep-alive sockets, pre-built requests",
     }
 
 
@@ -248,54 +284,115 @@ def rss_kb(pid: int) -> int:
     return 0
 
 
-def bench_upload(stack: Stack, path: Path) -> list[dict[str, Any]]:
+def _chunks(fh: Any, head: bytes = b"", tail: bytes = b"", size: int = 1 << 20) -> Any:
+    if head:
+        yield head
+    while chunk := fh.read(size):
+        yield chunk
+    if tail:
+        yield tail
+
+
+UPLOAD_ROUNDS = 3
+
+
+def _upload_once(stack: Stack, path: Path, mode: str) -> tuple[float, float]:
+    """One timed upload: (seconds, peak resident growth of the server in MB); deletes it after."""
     size = path.stat().st_size
+    base_rss = rss_kb(stack.api.pid)
+    peak = [base_rss]
+    stop = threading.Event()
+
+    def watch(stop: threading.Event = stop, peak: list[int] = peak) -> None:
+        while not stop.is_set():
+            peak[0] = max(peak[0], rss_kb(stack.api.pid))
+            time.sleep(0.05)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
     t0 = time.perf_counter()
-    shutil.copyfile(path, path.with_suffix(".copy"))
-    copy_s = time.perf_counter() - t0
-    path.with_suffix(".copy").unlink()
-    rows = []
-    for mode in ("multipart", "raw"):
-        base_rss = rss_kb(stack.api.pid)
-        peak = [base_rss]
-        stop = threading.Event()
+    # The client streams the file in 1 MiB reads (httpx's own encoders read 64 KiB at a time,
+    # which costs the client a core's worth of Python on this 2-core box); the body is a
+    # plain multipart/form-data (as curl -F sends it) or the raw file, with Content-Length.
+    with open(path, "rb") as fh:
+        if mode == "multipart":
+            boundary = os.urandom(16).hex()
+            head = (
+                f'--{boundary}\r\nContent-Disposition: form-data; name="file"; '
+                f'filename="{path.name}"\r\nContent-Type: application/octet-stream\r\n\r\n'
+            ).encode()
+            tail = f"\r\n--{boundary}--\r\n".encode()
+            response = httpx.post(
+                f"{stack.base}/v1/datasets",
+                content=_chunks(fh, head, tail),
+                timeout=1200,
+                headers={
+                    "content-type": f"multipart/form-data; boundary={boundary}",
+                    "content-length": str(len(head) + size + len(tail)),
+                },
+            )
+        else:
+            response = httpx.post(
+                f"{stack.base}/v1/datasets",
+                content=_chunks(fh),
+                timeout=1200,
+                headers={
+                    "content-type": "application/x-hdf5",
+                    "x-filename": path.name,
+                    "content-length": str(size),
+                },
+            )
+    elapsed = time.perf_counter() - t0
+    stop.set()
+    thread.join()
+    response.raise_for_status()
+    httpx.delete(f"{stack.base}/v1/datasets/{response.json()['id']}")
+    return elapsed, (peak[0] - base_rss) / 1024
 
-        def watch(stop: threading.Event = stop, peak: list[int] = peak) -> None:
-            while not stop.is_set():
-                peak[0] = max(peak[0], rss_kb(stack.api.pid))
-                time.sleep(0.05)
 
-        thread = threading.Thread(target=watch, daemon=True)
-        thread.start()
+def bench_upload(stack: Stack, path: Path) -> list[dict[str, Any]]:
+    """Each mode ``UPLOAD_ROUNDS`` times, interleaved, and the median; the disk copy likewise.
+
+    Whatever writes first after the 2 GB test file was made runs at a fraction of the later
+    speed on this VM (a plain 2 GB write of 1 MiB blocks: 384 MB/s the first time, 4.8 GB/s the
+    next: the guest's fresh page-cache memory is slow on first touch). With one run per mode that
+    penalty landed on the multipart row (first) and made it look 25 % slower than raw. Now the
+    disk copies run first (their first run shows it in ``disk_copy_runs_mb_per_s``), the first
+    upload is still slower and is reported (``first_mb_per_s``), and the medians of the
+    interleaved uploads compare like with like.
+    Each run starts after ``os.sync()`` (not timed) so no run pays another's writeback.
+    """
+    size = path.stat().st_size
+    copies = []
+    for _ in range(UPLOAD_ROUNDS):
+        os.sync()
         t0 = time.perf_counter()
-        with open(path, "rb") as fh:
-            if mode == "multipart":
-                response = httpx.post(
-                    f"{stack.base}/v1/datasets", files={"file": (path.name, fh)}, timeout=1200
-                )
-            else:
-                response = httpx.post(
-                    f"{stack.base}/v1/datasets",
-                    content=fh,
-                    timeout=1200,
-                    headers={"content-type": "application/x-hdf5", "x-filename": path.name},
-                )
-        elapsed = time.perf_counter() - t0
-        stop.set()
-        thread.join()
-        response.raise_for_status()
+        shutil.copyfile(path, path.with_suffix(".copy"))
+        copies.append(time.perf_counter() - t0)
+        path.with_suffix(".copy").unlink()
+    copy_s = statistics.median(copies)
+    runs: dict[str, list[tuple[float, float]]] = {"multipart": [], "raw": []}
+    for _ in range(UPLOAD_ROUNDS):
+        for mode in runs:
+            os.sync()
+            runs[mode].append(_upload_once(stack, path, mode))
+    rows = []
+    for mode, timed in runs.items():
+        elapsed = statistics.median(t for t, _ in timed)
         rows.append(
             {
                 "mode": mode,
                 "bytes": size,
                 "seconds": elapsed,
                 "mb_per_s": size / elapsed / 1e6,
-                "rss_growth_mb": (peak[0] - base_rss) / 1024,
+                "runs_mb_per_s": [size / t / 1e6 for t, _ in timed],
+                "first_mb_per_s": size / timed[0][0] / 1e6,
+                "rss_growth_mb": max(g for _, g in timed),
                 "disk_copy_mb_per_s": size / copy_s / 1e6,
+                "disk_copy_runs_mb_per_s": [size / t / 1e6 for t in copies],
                 "ratio_to_disk_copy": (size / elapsed) / (size / copy_s),
             }
         )
-        httpx.delete(f"{stack.base}/v1/datasets/{response.json()['id']}")
     return rows
 
 

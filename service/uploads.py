@@ -17,8 +17,10 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 
 from service.errors import Problem
 
+Buffer = bytes | memoryview
 MAX_FORM_FIELD = 1024 * 1024
 COALESCE_BYTES = 1024 * 1024
+MAX_PIECES = 4096
 SAFE_NAME = re.compile(r"[^A-Za-z0-9._-]+")
 
 
@@ -37,49 +39,63 @@ class Received:
 
 
 class _Writer:
-    """Writes and hashes chunks on a thread (both release the GIL), so parsing the next chunk of the
-    request overlaps with the disk; the bounded queue keeps memory flat when the disk is slower."""
+    """Writes and hashes blocks on a thread (both release the GIL), so parsing the next chunk of the
+    request overlaps with the disk; the bounded queue keeps memory flat when the disk is slower.
+
+    The socket's chunks (bytes, or views into them for multipart) are joined into blocks of
+    ``COALESCE_BYTES``: the thread then drops and retakes the GIL twice per block (hash, write),
+    not per chunk, which matters because retaking it can wait a whole switch interval while the
+    event loop parses.
+    """
 
     def __init__(self, target: Path, depth: int = 16) -> None:
         self.digest = hashlib.sha256()
         self.out: BinaryIO = open(target, "wb")  # noqa: SIM115 - closed by close()
         self.queue: queue.Queue[bytes | None] = queue.Queue(maxsize=depth)
         self.error: BaseException | None = None
-        self._pending: list[bytes] = []
+        self._pending: list[Buffer] = []
         self._pending_size = 0
         self.thread = threading.Thread(target=self._run, daemon=True, name="upload-writer")
         self.thread.start()
 
     def _run(self) -> None:
-        while (chunk := self.queue.get()) is not None:
+        while (block := self.queue.get()) is not None:
             if self.error is None:
                 try:
-                    self.out.write(chunk)
-                    self.digest.update(chunk)
+                    self.digest.update(block)
+                    self.out.write(block)
                 except BaseException as exc:  # reported by close()
                     self.error = exc
 
-    async def put(self, chunk: bytes) -> None:
+    def _take(self) -> bytes:
+        block = b"".join(self._pending)
+        self._pending, self._pending_size = [], 0
+        return block
+
+    def _full(self) -> bool:
+        return self._pending_size >= COALESCE_BYTES or len(self._pending) >= MAX_PIECES
+
+    async def put(self, chunk: Buffer) -> None:
         # Coalesce the socket's small chunks into ~1 MiB blocks: fewer queue hand-offs and writes.
         self._pending.append(chunk)
         self._pending_size += len(chunk)
-        if self._pending_size < COALESCE_BYTES:
+        if not self._full():
             return
-        block = b"".join(self._pending)
-        self._pending, self._pending_size = [], 0
+        block = self._take()
         try:
             self.queue.put_nowait(block)
         except queue.Full:
             await run_in_threadpool(self.queue.put, block)
 
-    def put_sync(self, chunk: bytes) -> None:
+    def put_sync(self, chunk: Buffer) -> None:
         self._pending.append(chunk)
         self._pending_size += len(chunk)
+        if self._full():
+            self.queue.put(self._take())
 
     def close(self) -> str:
         if self._pending:
-            self.queue.put(b"".join(self._pending))
-            self._pending, self._pending_size = [], 0
+            self.queue.put(self._take())
         self.queue.put(None)
         self.thread.join()
         self.out.close()
@@ -129,7 +145,7 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     state: dict[str, Any] = {"name": None, "filename": None, "header": b"", "value": b"", "buf": []}
     headers: dict[bytes, bytes] = {}
     seen_file = False
-    pending: list[bytes] = []
+    pending: list[Buffer] = []
 
     def on_part_begin() -> None:
         headers.clear()
@@ -153,13 +169,18 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         nonlocal seen_file
-        chunk = data[start:end]
         if state["name"] == "file":
             seen_file = True
-            guard.add(len(chunk))
-            pending.append(chunk)
+            guard.add(end - start)
+            # A view, not a copy, of an immutable chunk: it keeps the chunk alive until joined.
+            if not isinstance(data, bytes):
+                pending.append(bytes(data[start:end]))
+            elif start == 0 and end == len(data):
+                pending.append(data)
+            else:
+                pending.append(memoryview(data)[start:end])
         else:
-            state["buf"].append(chunk)
+            state["buf"].append(data[start:end])
             if sum(len(b) for b in state["buf"]) > MAX_FORM_FIELD:
                 raise Problem(
                     413, f"form field {state['name']!r} is larger than {MAX_FORM_FIELD} bytes"
