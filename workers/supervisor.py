@@ -57,6 +57,11 @@ class Supervisor(threading.Thread):
         self._last_prune = 0.0
 
     def run(self) -> None:
+        # Learn the broker's epoch at once: a restart before the first tick would go unnoticed.
+        try:
+            self._check_broker()
+        except Exception:
+            log.warning("supervisor broker check failed", exc_info=True)
         while not self.stopped.wait(self.interval):
             try:
                 self.tick()
