@@ -14,8 +14,8 @@ def atomic_write_path(final: str | os.PathLike[str]) -> Iterator[Path]:
     """Yield a temporary path beside ``final``; ``os.replace`` it onto ``final`` if the block succeeds.
 
     The temporary file lives in the same folder so the rename is atomic on POSIX; on failure it is
-    removed and ``final`` is left untouched. (A copy of workers.pipelines.context.atomic_path, kept
-    here because algorithms/ must not import workers/.)
+    removed and ``final`` is left untouched. Workers use it as ``workers.pipelines.context.atomic_path``,
+    so no reader ever sees a half-written artifact.
     """
     final_path = Path(final)
     final_path.parent.mkdir(parents=True, exist_ok=True)
