@@ -1,12 +1,11 @@
 """Dataset validation at upload/registration (torch-free): format, shape, dtype, finiteness, geometry.
 
-Uses the data team's ``algorithms.io.datasets.inspect_dataset`` when it exists and stays torch-free;
-this module's own reader is the fallback and also enforces the service's size limits.
+Cheap checks of its own first (magic bytes, dimension limits, a full NaN/Inf scan), then the
+torch-free ``algorithms.io.datasets.inspect_dataset`` for formats and geometry agreement.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
@@ -112,15 +111,6 @@ def _check_finite(data: Any) -> None:
             )
 
 
-def _expected_shape(geometry: dict[str, Any]) -> tuple[int, ...]:
-    from algorithms.geometry_schema import parse_geometry
-
-    try:
-        return parse_geometry(geometry).data_shape
-    except ValueError as exc:  # pydantic's ValidationError is a ValueError
-        raise InvalidDataset(f"invalid geometry: {exc}") from exc
-
-
 def inspect_file(
     path: Path,
     geometry: dict[str, Any] | None = None,
@@ -137,12 +127,8 @@ def inspect_file(
     """
     fmt = sniff_format(path)
     _precheck(path, fmt, max_elements, max_dimension)
-    try:
-        from algorithms.io.datasets import DatasetError, inspect_dataset
-    except ImportError:  # the reader is not installed: the service's own reader decides
-        return _inspect_fallback(
-            path, geometry, max_elements=max_elements, max_dimension=max_dimension
-        )
+    from algorithms.io.datasets import DatasetError, inspect_dataset
+
     try:
         info = inspect_dataset(path, geometry, max_bytes=max_elements * 8)
     except DatasetError as exc:
@@ -162,15 +148,8 @@ def check_geometry(
     path: Path, geometry: dict[str, Any], fmt: str, shape: list[int]
 ) -> dict[str, Any]:
     """A job's geometry override, checked against the stored dataset (no full rescan)."""
-    try:
-        from algorithms.io.datasets import DatasetError, inspect_dataset
-    except ImportError:
-        expected = _expected_shape(geometry)
-        if not _shape_agrees(tuple(shape), expected, fmt):
-            raise InvalidDataset(
-                f"the geometry expects data of shape {list(expected)} but the dataset holds {shape}"
-            ) from None
-        return geometry
+    from algorithms.io.datasets import DatasetError, inspect_dataset
+
     try:
         return inspect_dataset(path, geometry)["geometry"]
     except DatasetError as exc:
@@ -206,97 +185,3 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
             _check_finite(dset)
         except (OSError, KeyError, RuntimeError) as exc:
             raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
-
-
-def _inspect_fallback(
-    path: Path,
-    geometry: dict[str, Any] | None = None,
-    *,
-    max_elements: int = 2 * 1024**3,
-    max_dimension: int = 65_536,
-) -> dict[str, Any]:
-    """Validate ``path`` and describe it: ``format``, ``shape``, ``dtype``, ``geometry``.
-
-    Raises InvalidDataset (422, or 415 for a file that is neither HDF5 nor .npy).
-    """
-    import numpy as np
-
-    fmt = sniff_format(path)
-    theta: list[float] | None = None
-    if fmt == "npy":
-        try:
-            data = np.load(path, mmap_mode="r", allow_pickle=False)
-        except ValueError as exc:
-            raise InvalidDataset(f"unreadable .npy file: {exc}") from exc
-        _check_dims(data.shape, max_elements, max_dimension)
-        shape, dtype = tuple(int(n) for n in data.shape), str(data.dtype)
-        if data.dtype.kind not in "fiu":
-            raise InvalidDataset(f"dtype {data.dtype} is not numeric")
-        _check_finite(data)
-        file_geometry = None
-    else:
-        import h5py
-
-        try:
-            fh = h5py.File(path, "r")
-        except OSError as exc:
-            raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
-        with fh:
-            try:
-                fmt, dset, theta = _find_hdf5_data(fh)
-                _check_dims(dset.shape, max_elements, max_dimension)
-                shape, dtype = tuple(int(n) for n in dset.shape), str(dset.dtype)
-                if dset.dtype.kind not in "fiu":
-                    raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
-                _check_finite(dset)
-                file_geometry = None
-                if "tomoseg/geometry" in fh:
-                    raw = fh["tomoseg/geometry"][()]
-                    file_geometry = json.loads(raw.decode() if isinstance(raw, bytes) else raw)
-            except (OSError, KeyError, RuntimeError) as exc:
-                raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
-    geometry = geometry or file_geometry
-    if geometry is None and theta is not None and len(shape) == 3:
-        geometry = _default_geometry(shape, theta)
-    if geometry is not None:
-        expected = _expected_shape(geometry)
-        if not _shape_agrees(shape, expected, fmt):
-            raise InvalidDataset(
-                f"the geometry expects data of shape {list(expected)} but the file holds {list(shape)}"
-            )
-    elif fmt == "npy":
-        raise InvalidDataset("a .npy sinogram needs a geometry (form field or JSON 'geometry')")
-    kind = "spectral" if fmt == "dx-spectral" else "projections"
-    return {"format": fmt, "shape": list(shape), "dtype": dtype, "geometry": geometry, "kind": kind}
-
-
-def _shape_agrees(shape: tuple[int, ...], expected: tuple[int, ...], fmt: str) -> bool:
-    if fmt == "dx-spectral":
-        shape = shape[1:]  # (bins, angles, rows, cols)
-    if shape == expected:
-        return True
-    # 2D data stored as Data Exchange has rows == 1: (angles, 1, det) matches (angles, det).
-    return (
-        len(shape) == 3
-        and len(expected) == 2
-        and shape[1] == 1
-        and (shape[0], shape[2]) == expected
-    )
-
-
-def _default_geometry(shape: tuple[int, ...], theta: list[float]) -> dict[str, Any]:
-    """The contract's default: parallel2d / parallel3d with the file's angles, unit spacing."""
-    _, rows, cols = shape[-3:]
-    if rows == 1:
-        return {
-            "version": 1,
-            "type": "parallel2d",
-            "angles_deg": theta,
-            "detector": {"count": cols, "spacing": 1.0},
-        }
-    return {
-        "version": 1,
-        "type": "parallel3d",
-        "angles_deg": theta,
-        "detector": {"rows": rows, "cols": cols, "spacing": [1.0, 1.0]},
-    }
