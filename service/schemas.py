@@ -33,6 +33,7 @@ class DatasetPublic(BaseModel):
 
 class DatasetList(BaseModel):
     items: list[DatasetPublic]
+    next_page_token: str | None = None
 
 
 class AlgorithmPublic(BaseModel):

@@ -227,12 +227,32 @@ class Store:
         with self.session() as s:
             return s.get(DatasetRow, dataset_id)
 
-    def list_datasets(self, owner: str | None = None) -> list[DatasetRow]:
+    def list_datasets(
+        self,
+        owner: str | None = None,
+        *,
+        page_size: int = 50,
+        page_token: str | None = None,
+    ) -> tuple[list[DatasetRow], str | None]:
+        """Newest first, keyset-paginated on (created, id) like the jobs listing."""
         with self.session() as s:
-            q = select(DatasetRow).order_by(DatasetRow.created.desc())
+            q = select(DatasetRow)
             if owner is not None:
                 q = q.where(DatasetRow.owner == owner)
-            return list(s.scalars(q))
+            if page_token:
+                created, last_id = decode_page_token(page_token)
+                q = q.where(
+                    or_(
+                        DatasetRow.created < created,
+                        (DatasetRow.created == created) & (DatasetRow.id < last_id),
+                    )
+                )
+            q = q.order_by(DatasetRow.created.desc(), DatasetRow.id.desc()).limit(page_size + 1)
+            rows = list(s.scalars(q))
+        if len(rows) > page_size:
+            last = rows[page_size - 1]
+            return rows[:page_size], encode_page_token(as_utc(last.created) or utcnow(), last.id)
+        return rows, None
 
     def delete_dataset(self, dataset_id: str) -> None:
         with self.session() as s:

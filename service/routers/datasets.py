@@ -16,9 +16,11 @@ from service.datasets_service import (
 )
 from service.deps import StorageDep, StoreDep
 from service.errors import Problem, validation_errors
+from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import DatasetList, DatasetPublic, DatasetRegister
 from service.settings import SettingsDep
 from service.uploads import check_declared_length, receive_multipart, receive_raw, safe_filename
+from workers.store import PageTokenError
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 RAW_TYPES = {"application/octet-stream", "application/x-hdf5", "application/x-npy"}
@@ -123,9 +125,20 @@ async def create_dataset(
 
 
 @router.get("", response_model=DatasetList)
-def list_datasets(principal: Reader, store: StoreDep) -> DatasetList:
+def list_datasets(
+    principal: Reader,
+    settings: SettingsDep,
+    store: StoreDep,
+    page_size: PageSize = 50,
+    page_token: PageToken = None,
+) -> DatasetList:
+    check_page_size(settings, page_size)
     owner = None if principal.is_admin else principal.name
-    return DatasetList(items=[dataset_public(r) for r in store.list_datasets(owner)])
+    try:
+        rows, token = store.list_datasets(owner, page_size=page_size, page_token=page_token)
+    except PageTokenError as exc:
+        raise invalid_page_token(exc) from exc
+    return DatasetList(items=[dataset_public(r) for r in rows], next_page_token=token)
 
 
 def _owned(store: StoreDep, dataset_id: str, principal: Reader) -> object:

@@ -7,7 +7,7 @@ import json
 from collections.abc import AsyncIterator
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query, Request, Response
+from fastapi import APIRouter, Header, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 
@@ -15,6 +15,7 @@ from service.auth import Principal, Reader, Submitter
 from service.deps import ExecutorDep, StorageDep, StoreDep
 from service.errors import Problem
 from service.jobs_service import artifact_listing, job_public, submit_job
+from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import ArtifactList, ArtifactPublic, JobCreate, JobList, JobPublic
 from service.settings import SettingsDep
 from workers.jobs import JobState
@@ -64,15 +65,10 @@ def list_jobs(
     store: StoreDep,
     storage: StorageDep,
     state: JobState | None = None,
-    page_size: Annotated[int, Query(ge=1, le=1000)] = 50,
-    page_token: Annotated[str | None, Query(max_length=500)] = None,
+    page_size: PageSize = 50,
+    page_token: PageToken = None,
 ) -> JobList:
-    if page_size > settings.max_page_size:
-        raise Problem(
-            422,
-            f"page_size: at most {settings.max_page_size}",
-            errors=[{"field": "page_size", "message": "too large"}],
-        )
+    check_page_size(settings, page_size)
     try:
         rows, token = store.list_jobs(
             state=state,
@@ -81,9 +77,7 @@ def list_jobs(
             page_token=page_token,
         )
     except PageTokenError as exc:
-        raise Problem(
-            400, str(exc), errors=[{"field": "page_token", "message": "invalid"}]
-        ) from exc
+        raise invalid_page_token(exc) from exc
     return JobList(items=[job_public(r, storage) for r in rows], next_page_token=token)
 
 

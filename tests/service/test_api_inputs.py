@@ -208,10 +208,31 @@ def test_registration_inside_root_works_and_delete_keeps_file(
     assert path.exists()
 
 
+@pytest.mark.parametrize("resource", ["/v1/jobs", "/v1/datasets"])
 @pytest.mark.parametrize("token", ["garbage", "eyJ4IjogMX0", "!!!"])
-def test_bad_page_token_is_400(client: TestClient, token: str) -> None:
-    body = assert_problem(client.get("/v1/jobs", params={"page_token": token}), 400)
+def test_bad_page_token_is_400(client: TestClient, resource: str, token: str) -> None:
+    body = assert_problem(client.get(resource, params={"page_token": token}), 400)
     assert body["errors"][0]["field"] == "page_token"
+
+
+def test_datasets_listing_pages_through_every_dataset_once(
+    client: TestClient, tmp_path: Path
+) -> None:
+    made = {upload(client, write_dx(tmp_path / f"scan{i}.h5")).json()["id"] for i in range(5)}
+    seen: list[str] = []
+    token: str | None = None
+    while True:
+        params: dict[str, Any] = {"page_size": 2}
+        if token:
+            params["page_token"] = token
+        page = client.get("/v1/datasets", params=params).json()
+        assert len(page["items"]) <= 2
+        seen += [d["id"] for d in page["items"]]
+        token = page["next_page_token"]
+        if token is None:
+            break
+    assert len(seen) == len(set(seen)) and made <= set(seen)
+    assert_problem(client.get("/v1/datasets", params={"page_size": 0}), 422, "page_size")
 
 
 def test_bad_state_filter_is_422(client: TestClient) -> None:
