@@ -136,6 +136,27 @@ class EventRow(Base):
     created: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class WebhookRow(Base):
+    """Outbox of webhook deliveries: written with the final state, so a dead worker loses none."""
+
+    __tablename__ = "webhook_deliveries"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)  # webhook-id, same on retries
+    job_id: Mapped[str] = mapped_column(String(40), index=True)
+    url: Mapped[str] = mapped_column(Text)
+    state: Mapped[str] = mapped_column(String(16), index=True, default="pending")
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    claimed_until: Mapped[datetime | None] = mapped_column(nullable=True)
+    next_attempt: Mapped[datetime] = mapped_column(default=utcnow)
+    last_error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created: Mapped[datetime] = mapped_column(default=utcnow)
+    delivered: Mapped[datetime | None] = mapped_column(nullable=True)
+
+
+def _queue_webhook(session: Session, row: JobRow) -> None:
+    if row.webhook_url and row.parent_id is None:
+        session.add(WebhookRow(id=f"msg_{uuid.uuid4().hex}", job_id=row.id, url=row.webhook_url))
+
+
 class PageTokenError(ValueError):
     """A page_token that this server did not issue."""
 
@@ -468,6 +489,7 @@ class Store:
             if error:
                 data["error"] = error
             s.add(EventRow(job_id=job_id, kind="state", data=data))
+            _queue_webhook(s, row)
         return True
 
     def request_cancel(self, job_id: str) -> JobRow | None:
@@ -481,6 +503,7 @@ class Store:
                 row.finished = utcnow()
                 row.error = {"type": "cancelled", "message": "cancelled before it started"}
                 s.add(EventRow(job_id=job_id, kind="state", data={"state": "cancelled"}))
+                _queue_webhook(s, row)
             elif row.state == "running":
                 row.state = "cancelling"
                 row.cancel_requested = True
@@ -499,6 +522,7 @@ class Store:
                 row.finished = utcnow()
                 row.error = {"type": "cancelled", "message": "cancel requested"}
                 s.add(EventRow(job_id=job_id, kind="state", data={"state": "cancelled"}))
+                _queue_webhook(s, row)
             return row
 
     def requeue(self, job_id: str, reason: str, only_expired: bool = True) -> bool:
@@ -560,6 +584,57 @@ class Store:
                 .limit(limit)
             )
             return list(s.scalars(q))
+
+    # Webhook outbox ----------------------------------------------------------------------------
+    def pending_webhooks(
+        self, job_id: str | None = None, due_only: bool = True
+    ) -> list[WebhookRow]:
+        """Deliveries still owed (by default only those whose retry time has come)."""
+        with self.session() as s:
+            q = select(WebhookRow).where(WebhookRow.state == "pending")
+            if due_only:
+                q = q.where(WebhookRow.next_attempt <= utcnow())
+            if job_id is not None:
+                q = q.where(WebhookRow.job_id == job_id)
+            return list(s.scalars(q.order_by(WebhookRow.created)))
+
+    def claim_webhook(self, msg_id: str, seconds: float) -> bool:
+        """Take one delivery for ``seconds`` (a conditional update: one sender at a time)."""
+        now = utcnow()
+        with self.session() as s:
+            result = s.execute(
+                update(WebhookRow)
+                .where(
+                    WebhookRow.id == msg_id,
+                    WebhookRow.state == "pending",
+                    or_(WebhookRow.claimed_until.is_(None), WebhookRow.claimed_until < now),
+                )
+                .values(claimed_until=now + timedelta(seconds=seconds))
+                .execution_options(synchronize_session=False)
+            )
+            return bool(result.rowcount == 1)  # type: ignore[attr-defined]
+
+    def webhook_attempted(
+        self, msg_id: str, *, delivered: bool, error: str | None, max_attempts: int, retry_s: float
+    ) -> None:
+        """Record one attempt: delivered, failed for good, or pending again after ``retry_s``."""
+        with self.session() as s:
+            row = s.get(WebhookRow, msg_id, with_for_update=True)
+            if row is None or row.state != "pending":
+                return
+            row.attempts = (row.attempts or 0) + 1
+            row.last_error = error
+            row.claimed_until = None
+            if delivered:
+                row.state, row.delivered = "delivered", utcnow()
+            elif row.attempts >= max_attempts:
+                row.state = "failed"
+            else:
+                row.next_attempt = utcnow() + timedelta(seconds=retry_s)
+
+    def get_webhook(self, msg_id: str) -> WebhookRow | None:
+        with self.session() as s:
+            return s.get(WebhookRow, msg_id)
 
     def expired_jobs(self, now: datetime | None = None) -> list[JobRow]:
         with self.session() as s:

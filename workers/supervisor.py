@@ -1,5 +1,5 @@
 """The supervisor thread of the API process: requeues jobs of dead workers, resends after a broker
-restart, and prunes expired artifacts (the retention policy)."""
+restart, delivers webhooks a dead worker left owed, and prunes expired artifacts (retention)."""
 
 from __future__ import annotations
 
@@ -55,6 +55,7 @@ class Supervisor(threading.Thread):
         self.interval = max(0.5, min(5.0, settings.lease_seconds / 3))
         self._epoch: str | None = None
         self._last_prune = 0.0
+        self._webhooks: threading.Thread | None = None
 
     def run(self) -> None:
         # Learn the broker's epoch at once: a restart before the first tick would go unnoticed.
@@ -84,6 +85,7 @@ class Supervisor(threading.Thread):
                 log.warning("job %s lost its worker; queued again", row.id)
                 self.executor.submit(row.id, row.queue)
         self._check_broker()
+        self._resend_webhooks()
         if (
             self.settings.retention_days > 0
             and time.monotonic() - self._last_prune > self.settings.prune_interval_s
@@ -106,6 +108,21 @@ class Supervisor(threading.Thread):
                     self.executor.submit(row.id, row.queue)
             log.warning("broker restarted: queued jobs sent again")
         self._epoch = epoch
+
+    def _resend_webhooks(self) -> None:
+        # Owed deliveries (their sender died, or a retry is due) go out on one side thread, so a
+        # slow receiver never delays the lease checks.
+        if not self.settings.webhook_secret or (self._webhooks and self._webhooks.is_alive()):
+            return
+        from workers.webhooks import deliver_pending
+
+        self._webhooks = threading.Thread(
+            target=deliver_pending,
+            args=(self.store, self.settings),
+            daemon=True,
+            name="tomoseg-webhook-resend",
+        )
+        self._webhooks.start()
 
     def stop(self) -> None:
         self.stopped.set()

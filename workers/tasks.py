@@ -232,13 +232,13 @@ def _json_safe(summary: Any) -> dict[str, Any] | None:
 
 
 def _after_final(store: Store, storage: Storage, settings: Settings, job_id: str) -> None:
-    """Side effects of a top-level final state: the webhook."""
+    """Side effects of a top-level final state: deliver the webhook queued with that state."""
     row = store.get_job(job_id)
     if row is None or not row.webhook_url:
         return
     from workers.webhooks import deliver_in_background
 
-    deliver_in_background(row, settings)
+    deliver_in_background(store, row, settings)
 
 
 def _slab_finished(

@@ -9,11 +9,10 @@ import json
 import logging
 import threading
 import time
-import uuid
 from typing import Any
 
 from workers.settings import Settings
-from workers.store import JobRow, as_utc
+from workers.store import JobRow, Store, as_utc
 
 log = logging.getLogger(__name__)
 
@@ -65,36 +64,74 @@ def payload(row: JobRow) -> dict[str, Any]:
     }
 
 
-def deliver(url: str, body: dict[str, Any], settings: Settings) -> bool:
-    """POST with retries and exponential backoff; True once a 2xx came back."""
+CLAIM_S = 15.0  # one attempt's hold on a delivery: the 10 s request timeout plus a margin
+
+
+def send_once(url: str, msg_id: str, raw: bytes, settings: Settings) -> str | None:
+    """One signed POST; None once a 2xx came back, else what went wrong."""
     import httpx
 
-    raw = json.dumps(body, separators=(",", ":")).encode()
-    msg_id = f"msg_{uuid.uuid4().hex}"
+    ts = int(time.time())
+    headers = {
+        "content-type": "application/json",
+        "webhook-id": msg_id,
+        "webhook-timestamp": str(ts),
+        "webhook-signature": sign(settings.webhook_secret or "", msg_id, ts, raw),
+    }
+    try:
+        response = httpx.post(url, content=raw, headers=headers, timeout=10.0)
+    except httpx.HTTPError as exc:
+        log.warning("webhook %s failed: %s", url, exc)
+        return f"{type(exc).__name__}: {exc}"[:500]
+    if 200 <= response.status_code < 300:
+        return None
+    log.warning("webhook %s answered %s", url, response.status_code)
+    return f"HTTP {response.status_code}"
+
+
+def deliver_pending(store: Store, settings: Settings, job_id: str | None = None) -> int:
+    """Attempt every delivery that is due (of one job, or all); returns how many were sent."""
+    if not settings.webhook_secret:
+        return 0
+    sent = 0
+    for delivery in store.pending_webhooks(job_id):
+        if not store.claim_webhook(delivery.id, CLAIM_S):
+            continue  # another sender holds it
+        job = store.get_job(delivery.job_id)
+        if job is None:
+            error: str | None = "the job was deleted"
+            store.webhook_attempted(
+                delivery.id, delivered=False, error=error, max_attempts=1, retry_s=0
+            )
+            continue
+        raw = json.dumps(payload(job), separators=(",", ":")).encode()
+        error = send_once(delivery.url, delivery.id, raw, settings)
+        store.webhook_attempted(
+            delivery.id,
+            delivered=error is None,
+            error=error,
+            max_attempts=settings.webhook_attempts,
+            retry_s=settings.webhook_backoff_s * (2 ** (delivery.attempts or 0)),
+        )
+        sent += error is None
+    return sent
+
+
+def _deliver_job(store: Store, settings: Settings, job_id: str) -> None:
+    # Retry on the worker while it lives; the supervisor takes over whatever is left if it dies.
     for attempt in range(settings.webhook_attempts):
-        ts = int(time.time())
-        headers = {
-            "content-type": "application/json",
-            "webhook-id": msg_id,
-            "webhook-timestamp": str(ts),
-            "webhook-signature": sign(settings.webhook_secret or "", msg_id, ts, raw),
-        }
-        try:
-            response = httpx.post(url, content=raw, headers=headers, timeout=10.0)
-            if 200 <= response.status_code < 300:
-                return True
-            log.warning("webhook %s answered %s", url, response.status_code)
-        except httpx.HTTPError as exc:
-            log.warning("webhook %s failed: %s", url, exc)
+        deliver_pending(store, settings, job_id)
+        if not store.pending_webhooks(job_id, due_only=False):
+            return
         time.sleep(settings.webhook_backoff_s * (2**attempt))
-    return False
 
 
-def deliver_in_background(row: JobRow, settings: Settings) -> threading.Thread | None:
+def deliver_in_background(store: Store, row: JobRow, settings: Settings) -> threading.Thread | None:
+    """Start delivering the outbox entries of a job that just ended (no-op without a webhook)."""
     if not row.webhook_url or not settings.webhook_secret:
         return None
     thread = threading.Thread(
-        target=deliver, args=(row.webhook_url, payload(row), settings), daemon=True
+        target=_deliver_job, args=(store, settings, row.id), daemon=True, name="tomoseg-webhook"
     )
     thread.start()
     return thread
