@@ -256,19 +256,25 @@ class Store:
         page_token: str | None = None,
     ) -> tuple[list[DatasetRow], str | None]:
         """Newest first, keyset-paginated on (created, id) like the jobs listing."""
-        with self.session() as s:
-            q = select(DatasetRow)
-            if owner is not None:
-                q = q.where(DatasetRow.owner == owner)
-            if page_token:
-                created, last_id = decode_page_token(page_token)
-                q = q.where(
-                    or_(
-                        DatasetRow.created < created,
-                        (DatasetRow.created == created) & (DatasetRow.id < last_id),
-                    )
+        q = select(DatasetRow)
+        if owner is not None:
+            q = q.where(DatasetRow.owner == owner)
+        return self._page(q, DatasetRow, page_size, page_token)
+
+    def _page(
+        self, q: Any, model: Any, page_size: int, page_token: str | None
+    ) -> tuple[list, str | None]:
+        """One page of ``q`` newest first on (created, id), and the token of the next page."""
+        if page_token:
+            created, last_id = decode_page_token(page_token)
+            q = q.where(
+                or_(
+                    model.created < created,
+                    (model.created == created) & (model.id < last_id),
                 )
-            q = q.order_by(DatasetRow.created.desc(), DatasetRow.id.desc()).limit(page_size + 1)
+            )
+        q = q.order_by(model.created.desc(), model.id.desc()).limit(page_size + 1)
+        with self.session() as s:
             rows = list(s.scalars(q))
         if len(rows) > page_size:
             last = rows[page_size - 1]
@@ -306,26 +312,12 @@ class Store:
         page_token: str | None = None,
     ) -> tuple[list[JobRow], str | None]:
         """Newest first, keyset-paginated on (created, id); returns the page and the next token."""
-        with self.session() as s:
-            q = select(JobRow).where(JobRow.parent_id.is_(None))
-            if state is not None:
-                q = q.where(JobRow.state == state)
-            if owner is not None:
-                q = q.where(JobRow.owner == owner)
-            if page_token:
-                created, last_id = decode_page_token(page_token)
-                q = q.where(
-                    or_(
-                        JobRow.created < created,
-                        (JobRow.created == created) & (JobRow.id < last_id),
-                    )
-                )
-            q = q.order_by(JobRow.created.desc(), JobRow.id.desc()).limit(page_size + 1)
-            rows = list(s.scalars(q))
-        if len(rows) > page_size:
-            last = rows[page_size - 1]
-            return rows[:page_size], encode_page_token(as_utc(last.created) or utcnow(), last.id)
-        return rows, None
+        q = select(JobRow).where(JobRow.parent_id.is_(None))
+        if state is not None:
+            q = q.where(JobRow.state == state)
+        if owner is not None:
+            q = q.where(JobRow.owner == owner)
+        return self._page(q, JobRow, page_size, page_token)
 
     def count_active(self, owner: str) -> int:
         with self.session() as s:
