@@ -127,6 +127,22 @@ class _Base:
 
 
 @dataclass(frozen=True, kw_only=True)
+class _Divergent(_Base):
+    """A point source: distances source-to-origin and origin-to-detector (fan and cone beam)."""
+
+    source_origin: float
+    origin_detector: float
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        _check_distances(self.source_origin, self.origin_detector)
+
+    @property
+    def magnification(self) -> float:
+        return (self.source_origin + self.origin_detector) / self.source_origin
+
+
+@dataclass(frozen=True, kw_only=True)
 class _Flat2D(_Base):
     det_count: int
     det_spacing: float = 1.0
@@ -174,21 +190,10 @@ class Parallel2D(_Flat2D):
 
 
 @dataclass(frozen=True, kw_only=True)
-class Fan2D(_Flat2D):
+class Fan2D(_Divergent, _Flat2D):
     """2D fan beam with a flat detector; source and detector on opposite sides of the origin (ASTRA fanflat)."""
 
-    source_origin: float
-    origin_detector: float
-
     type: ClassVar[GeometryType] = "fan2d"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _check_distances(self.source_origin, self.origin_detector)
-
-    @property
-    def magnification(self) -> float:
-        return (self.source_origin + self.origin_detector) / self.source_origin
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -256,21 +261,10 @@ class Parallel3D(_Flat3D):
 
 
 @dataclass(frozen=True, kw_only=True)
-class Cone3D(_Flat3D):
+class Cone3D(_Divergent, _Flat3D):
     """3D cone beam, circular orbit about z, flat detector."""
 
-    source_origin: float
-    origin_detector: float
-
     type: ClassVar[GeometryType] = "cone3d"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        _check_distances(self.source_origin, self.origin_detector)
-
-    @property
-    def magnification(self) -> float:
-        return (self.source_origin + self.origin_detector) / self.source_origin
 
 
 Geometry = Parallel2D | Fan2D | Parallel3D | Cone3D
