@@ -43,3 +43,19 @@ def wait_state(
         if time.monotonic() > deadline:
             raise AssertionError(f"job {job_id} still {job['state']} after {timeout} s")
         time.sleep(0.05)
+
+
+def submit_sleep(
+    client: TestClient, dataset_id: str, iterations: int = 1, seconds_per_iteration: float = 0.0
+) -> dict[str, Any]:
+    """Submit the diagnostic ``sleep`` job and return its record (asserting the 202)."""
+    response = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset_id,
+            "algorithm": "sleep",
+            "params": {"iterations": iterations, "seconds_per_iteration": seconds_per_iteration},
+        },
+    )
+    assert response.status_code == 202, response.text
+    return dict(response.json())

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import wait_state, write_dx
+from svc_helpers import submit_sleep, wait_state, write_dx
 
 from service.auth import hash_key
 from workers.settings import ApiKeySpec, Settings
@@ -216,14 +216,7 @@ def test_retention_prunes_expired_artifacts(
     from workers.store import JobRow, Store, utcnow
     from workers.supervisor import prune_expired
 
-    job = client.post(
-        "/v1/jobs",
-        json={
-            "dataset_id": dataset["id"],
-            "algorithm": "sleep",
-            "params": {"iterations": 1, "seconds_per_iteration": 0},
-        },
-    ).json()
+    job = submit_sleep(client, dataset["id"])
     done = wait_state(client, job["id"], ("succeeded",))
     assert done["expires"] is not None and done["artifacts"]
     store = Store(settings.store_url)
@@ -306,14 +299,7 @@ def test_reference_ids_resolve_to_artifacts(
     from workers.store import Store
     from workers.tasks import _resolver
 
-    job = client.post(
-        "/v1/jobs",
-        json={
-            "dataset_id": dataset["id"],
-            "algorithm": "sleep",
-            "params": {"iterations": 1, "seconds_per_iteration": 0},
-        },
-    ).json()
+    job = submit_sleep(client, dataset["id"])
     wait_state(client, job["id"], ("succeeded",))
     store, storage = Store(settings.store_url), Storage(settings.data_dir)
     resolve = _resolver(store, storage)
