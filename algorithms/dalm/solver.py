@@ -10,7 +10,7 @@ import numpy as np
 
 from algorithms.dalm import dsc
 from algorithms.dalm.alm import ALM, circle_alm, edge_table
-from algorithms.dalm.init import initial_alm
+from algorithms.dalm.init import image_tv_alm, initial_alm
 from algorithms.dalm.projection import (
     DetectorModel,
     project_label_sinograms,
@@ -27,7 +27,7 @@ class DALMParams:
     lambda = 0.01, tau = 0.2, at most 500 iterations); lengths in pixels of the volume grid."""
 
     materials: int = 2
-    init: str = "tv"
+    init: str = "auto"  # tv_image for full scans, the paper's graph tv for limited angle
     l0: float = 4.0
     alpha: float = 8.0
     pdhg_iterations: int = 200
@@ -49,6 +49,19 @@ class DALMResult:
     convergence: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     initial_nu: np.ndarray | None = None
+
+
+AUTO_GAP = np.deg2rad(30.0)  # init=auto: pixel TV below this missing wedge, graph TV above
+
+
+def largest_angle_gap(geometry: Parallel2D | Fan2D) -> float:
+    """Largest gap (radians) between the view directions modulo pi, wrap-around included: 180/n
+    for n angles over a half turn, the missing wedge for a limited-angle scan."""
+    theta = np.sort(np.mod(np.asarray(geometry.angles_array(), dtype=np.float64), np.pi))
+    if len(theta) < 2:
+        return float(np.pi)
+    gaps = np.diff(np.concatenate([theta, [theta[0] + np.pi]]))
+    return float(gaps.max())
 
 
 def estimate_attenuations(
@@ -238,17 +251,24 @@ def dalm(
     timings = {"initialisation": 0.0, "projection_and_estimates": 0.0, "deformation": 0.0}
     t0 = time.perf_counter()
     nu = None
-    if params.init == "circle":
+    init = params.init
+    if init == "auto":
+        init = "tv_image" if largest_angle_gap(geometry) <= AUTO_GAP else "tv"
+    if init == "circle":
         alm = circle_alm(shape, params.l0, params.circle_radius)
         if params.materials > 2:
             alm.attenuations = np.linspace(0.0, 1.0, params.materials)
+    elif init == "tv_image":
+        alm, nu = image_tv_alm(
+            data, geometry, shape, materials=params.materials, edge_length=params.l0
+        )
     else:
         alm, nu = initial_alm(
             data,
             det,
             shape,
             materials=params.materials,
-            method=params.init,
+            method=init,
             edge_length=params.l0,
             alpha=params.alpha,
             iterations=params.pdhg_iterations,

@@ -82,3 +82,58 @@ def test_fan_beam_and_world_units():
     assert rel.max() < 0.03, rel
     labels = result.alm.rasterize((n, n))
     assert min(dice(labels, sim.labels, k) for k in (1, 2)) > 0.95
+
+
+def test_pixel_clusters_drop_partial_volume_halos():
+    """A blurred dense disk in a light body: the edge halo between 0 and the body, and between the
+    body and the disk, must not take a material's place."""
+    from scipy.ndimage import gaussian_filter
+
+    from algorithms.dalm.init import pixel_clusters
+
+    yy, xx = np.mgrid[-1:1:96j, -1:1:96j]
+    image = np.where(np.hypot(xx, yy) < 0.8, 0.4, 0.0)
+    image = np.where(np.hypot(xx - 0.2, yy) < 0.3, 1.0, image)
+    image = gaussian_filter(image, 1.2) + np.random.default_rng(0).normal(0, 0.01, image.shape)
+    labels, centres = pixel_clusters(image, 3)
+    np.testing.assert_allclose(centres, [0.0, 0.4, 1.0], atol=0.06)
+    assert labels.shape == image.shape and set(np.unique(labels)) == {0, 1, 2}
+    # four materials asked, three present: the missing one gets a centre in the largest gap
+    labels4, centres4 = pixel_clusters(image, 4)
+    assert len(centres4) == 4 and np.all(np.diff(centres4) > 0)
+    assert len(np.unique(labels4)) == 3
+
+
+def test_auto_init_follows_the_angular_coverage():
+    from algorithms.dalm.solver import AUTO_GAP, largest_angle_gap
+
+    def geom(lo, hi):
+        return Parallel2D(
+            angles=tuple(np.deg2rad(np.linspace(lo, hi, 30, endpoint=False))),
+            det_count=32,
+            volume=VolumeGrid(shape=(32, 32), voxel_size=(1.0, 1.0)),
+        )
+
+    assert np.isclose(largest_angle_gap(geom(0, 180)), np.deg2rad(6.0))
+    assert np.isclose(largest_angle_gap(geom(-45, 45)), np.deg2rad(93.0))
+    assert largest_angle_gap(geom(0, 180)) <= AUTO_GAP < largest_angle_gap(geom(-60, 60))
+
+
+def test_image_tv_init_labels_the_mesh():
+    """init=tv_image on a 3-material phantom: attenuations and labels close before any deformation."""
+    from algorithms.dalm.init import image_tv_alm
+    from algorithms.phantoms.materials import material_phantoms
+
+    n = 96
+    geometry = Parallel2D(
+        angles=tuple(np.linspace(0.0, np.pi, 30, endpoint=False)),
+        det_count=n,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
+    )
+    sim = simulate_dataset(material_phantoms()["three_materials"], geometry, seed=0)
+    alm, image = image_tv_alm(sim.data, geometry, (n, n), materials=4, edge_length=4.0)
+    assert image.shape == (n, n) and alm.num_labels == 4
+    truth = np.asarray(sim.attenuations, dtype=np.float64)
+    np.testing.assert_allclose(alm.attenuations[1:], truth[1:], rtol=0.15)
+    labels = alm.rasterize((n, n))
+    assert dice(labels, sim.labels, 1) > 0.9

@@ -15,14 +15,16 @@ class DALMParams(AlgorithmParams):
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
     materials: Annotated[int, Field(ge=2, le=16, description="labels including the background")] = 2
-    init: Literal["tv", "fbp", "circle"] = Field("tv", description="initial segmentation")
+    init: Literal["auto", "tv", "tv_image", "fbp", "circle"] = Field(
+        "auto", description="initial segmentation (auto: tv_image unless limited angle, then tv)"
+    )
     l0: Annotated[float, Field(ge=1.0, le=64.0, description="initial mesh edge length (px)")] = 4.0
     alpha: Annotated[float, Field(ge=0.0, le=1e6, description="graph-TV weight (eq. 11)")] = 8.0
     pdhg_iterations: Annotated[int, Field(ge=1, le=5000)] = 200
     l1: Annotated[float, Field(ge=1.0, le=64.0, description="average edge length (px)")] = 4.0
     lam: Annotated[
         float, Field(ge=0.0, le=1e6, alias="lambda", description="curve length weight")
-    ] = 0.01
+    ] = 0.3
     tau: Annotated[float, Field(gt=0.0, le=10.0, description="step size of eq. 7")] = 0.2
     iterations: Annotated[int, Field(ge=1, le=5000, description="at most this many iterations")] = (
         500
