@@ -30,6 +30,7 @@ import json
 import platform
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -147,12 +148,16 @@ def shape_options(quick: bool, optimizer: str, template: str, nested: bool = Fal
     return ShapeOptions(template=template, optimizer=optimizer, edge=4.0 if not nested else 1.0)  # type: ignore[arg-type]
 
 
-def single_objects(quick: bool, noises: list[float]) -> list[dict[str, Any]]:
-    n = 64 if quick else 192
+def single_objects(
+    quick: bool, noises: list[float], size: int | None = None, objects: list[str] | None = None
+) -> list[dict[str, Any]]:
+    n = size or (64 if quick else 192)
     geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
     pixel = 2.0 / n
     rows = []
     for name, (make, tmpl) in SINGLE_OBJECTS.items():
+        if objects and name not in objects:
+            continue
         obj = make()
         clean = raycast_mesh(obj.vertices, obj.faces, 1.0, geo, supersample=3)
         for eta in noises:
@@ -207,38 +212,65 @@ def threshold_volumes(image: np.ndarray, voxel: float) -> dict[int, float]:
     return {1: float((outer & ~core).sum() * voxel), 2: float(core.sum() * voxel)}
 
 
-def core_shell_case(quick: bool) -> list[dict[str, Any]]:
+def core_shell_case(
+    quick: bool, tilts: tuple[int, ...] = (72, 18), stretch: float = 1.0
+) -> list[dict[str, Any]]:
+    """``stretch`` scales the phantom along y (the beam at 0 degrees): a particle that is not
+    isotropic in the rotation plane, against which the "isotropic" attenuation rule is biased."""
     n = 64 if quick else 128
-    parts = core_shell()
+    parts = [replace(p, vertices=p.vertices * np.array([1.0, stretch, 1.0])) for p in core_shell()]
     truth = {1: parts[0].volume - parts[1].volume, 2: parts[1].volume}
     rows = []
-    for tilt in (72, 18):
+    for tilt in tilts:
         geo = geometry(n, np.arange(-tilt, tilt + 0.1, 3.0))
         clean = project_parts(parts, {0: 0.0, **CORE_SHELL_ATTENUATIONS}, geo)
         y = noisy(clean, 0.05, seed=tilt)
         vox = voxel_methods(geo, y, clean, 0.05)
         voxel = float(np.prod(geo.volume.voxel_size))
-        row: dict[str, Any] = {"tilt": tilt, "angles": geo.num_angles, "truth": truth}
+        row: dict[str, Any] = {
+            "tilt": tilt,
+            "angles": geo.num_angles,
+            "stretch_y": stretch,
+            "truth": truth,
+        }
         for k in ("sirt", "tv"):
             row[k] = threshold_volumes(vox[k]["image"], voxel)
-        for optname in ("adam", "largesteps"):
+        known = (CORE_SHELL_ATTENUATIONS[1], CORE_SHELL_ATTENUATIONS[2])
+        # tag: (optimizer, attenuations known and held fixed, attenuation rule when fitted);
+        # the "isotropic" rule acts below 90 degrees of range only, so "_joint" at +-18 only.
+        variants: dict[str, tuple[str, bool, str]] = {
+            "ours": ("adam", False, "isotropic"),
+            "ours_largesteps": ("largesteps", False, "isotropic"),
+            "ours_known": ("adam", True, "isotropic"),
+            "ours_largesteps_known": ("largesteps", True, "isotropic"),
+        }
+        if tilt < 45:
+            variants["ours_joint"] = ("adam", False, "joint")
+        for tag, (optname, is_known, rule) in variants.items():
             t0 = time.perf_counter()
-            res = reconstruct_shape(y, geo, shape_options(quick, optname, "nested", nested=True))
-            tag = "ours" if optname == "adam" else "ours_largesteps"
+            opts = shape_options(quick, optname, "nested", nested=True)
+            opts = replace(opts, attenuation_estimate=rule)  # type: ignore[arg-type]
+            if is_known:
+                opts = replace(opts, attenuations=known, fit_attenuations=False)
+            res = reconstruct_shape(y, geo, opts)
             row[tag] = res.volumes()
             row[f"{tag}_mu"] = res.attenuations
             row[f"{tag}_seconds"] = time.perf_counter() - t0
             checks = [e for e in res.events if e["event"] == "nesting_check"]
             row[f"{tag}_nesting_ok"] = bool(checks and checks[-1]["ok"])
-        for k in ("sirt", "tv", "ours", "ours_largesteps"):
+        methods = ("sirt", "tv", *variants)
+        for k in methods:
             row[f"{k}_error"] = {lab: abs(row[k][lab] - truth[lab]) / truth[lab] for lab in (1, 2)}
+            row[f"{k}_signed_error"] = {
+                lab: (row[k][lab] - truth[lab]) / truth[lab] for lab in (1, 2)
+            }
         rows.append(row)
         print(
             f"core-shell +-{tilt}: truth core {truth[2]:.4f} shell {truth[1]:.4f} | "
             + " | ".join(
-                f"{k} core {row[k][2]:.4f} ({100 * row[k + '_error'][2]:.1f}%) shell {row[k][1]:.4f} "
-                f"({100 * row[k + '_error'][1]:.1f}%)"
-                for k in ("sirt", "tv", "ours", "ours_largesteps")
+                f"{k} core {row[k][2]:.4f} ({100 * row[k + '_signed_error'][2]:+.1f}%) shell "
+                f"{row[k][1]:.4f} ({100 * row[k + '_signed_error'][1]:+.1f}%)"
+                for k in methods
             ),
             flush=True,
         )
@@ -286,6 +318,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--skip", nargs="*", default=[], choices=["single", "coreshell", "speed"])
     ap.add_argument("--noise", nargs="*", type=float, help="noise levels of the single objects")
+    ap.add_argument(
+        "--size",
+        type=int,
+        help="detector N x N and volume N^3 of the single objects (192; 64 quick)",
+    )
+    ap.add_argument("--objects", nargs="*", help="subset of the single objects")
+    ap.add_argument("--tilts", nargs="*", type=int, default=[72, 18], help="core-shell tilt ranges")
+    ap.add_argument(
+        "--stretch", type=float, default=1.0, help="core-shell phantom scaled along y (anisotropy)"
+    )
     ap.add_argument("--out", type=Path, default=RESULTS, help="results file")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -306,9 +348,10 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "single" not in args.skip:
         noises = args.noise or ([0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4])
-        results["single"] = single_objects(args.quick, noises)
+        results["single"] = single_objects(args.quick, noises, args.size, args.objects)
+        results["single_size"] = args.size or (64 if args.quick else 192)
     if "coreshell" not in args.skip:
-        results["core_shell"] = core_shell_case(args.quick)
+        results["core_shell"] = core_shell_case(args.quick, tuple(args.tilts), args.stretch)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1, default=float))
     print(f"wrote {args.out}")

@@ -122,7 +122,7 @@ def _cast(  # noqa: ANN202
 def raycast_mesh(
     vertices: np.ndarray,
     faces: np.ndarray,
-    face_weights: np.ndarray,
+    face_weights: float | np.ndarray,
     geometry: Parallel3D | Cone3D,
     supersample: int = 1,
 ) -> np.ndarray:

@@ -40,6 +40,7 @@ from algorithms.shape3d.projector import MeshProjector, MeshTopology
 
 Template = Literal["sphere", "torus", "nested"]
 Optimizer = Literal["adam", "largesteps"]
+AttenuationEstimate = Literal["joint", "isotropic"]
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,14 @@ class ShapeOptions:
     # learning rate is halved (0 = never): Adam's ~lr-sized steps on mu lag far behind the shape.
     attenuation_refit_every: int = 10
     attenuations: tuple[float, ...] | None = None  # initial mu per label >= 1 (geometry units)
+    # False: hold ``attenuations`` fixed (known materials) and fit only the surfaces.
+    fit_attenuations: bool = True
+    # "joint": least squares / Adam with the surfaces. "isotropic" (limited tilt only, see
+    # ``_isotropic_rescale``): at each remesh, each surface's extent along the mean beam is set
+    # to its in-plane lateral extent and its attenuation jump rescaled to keep the data fit;
+    # held fixed after the last remesh.
+    attenuation_estimate: AttenuationEstimate = "isotropic"
+    isotropic_max_range_deg: float = 90.0  # "isotropic" acts only below this angular range
     max_candidates: int = 1_000_000
 
 
@@ -162,13 +171,19 @@ def reconstruct_shape(
         return projector(xn * scale, faces, weights, topo)
 
     # Attenuations in normalised units (mu * scale): least squares on the template's projections.
+    if not opt.fit_attenuations and opt.attenuations is None:
+        raise ValueError("fit_attenuations=False needs the attenuations")
+    if opt.attenuations is not None and len(opt.attenuations) != n_labels - 1:
+        raise ValueError(f"attenuations: {n_labels - 1} values expected (labels 1..{n_labels - 1})")
+    fit_mu = opt.fit_attenuations
+    estimate = opt.estimate_attenuation and fit_mu
     if opt.attenuations is not None:
         mu0 = np.concatenate([[0.0], np.asarray(opt.attenuations, dtype=np.float64)]) * scale
     else:
         mu0 = np.concatenate([[0.0], np.ones(n_labels - 1)]) * scale
-    if opt.estimate_attenuation:
+    if estimate:
         mu0 = _least_squares_attenuations(project, x, y, n_labels, dev, dtype, fallback=mu0)
-    mu_free = torch.tensor(mu0[1:], dtype=dtype, device=dev, requires_grad=True)
+    mu_free = torch.tensor(mu0[1:], dtype=dtype, device=dev, requires_grad=fit_mu)
     zero = torch.zeros(1, dtype=dtype, device=dev)
     mu_opt = torch.optim.Adam([mu_free], lr=opt.learning_rate)
 
@@ -189,6 +204,8 @@ def reconstruct_shape(
     def vertices_of(var: torch.Tensor, system: SmoothingSystem | None) -> torch.Tensor:
         return system.solve(var) if system is not None else var
 
+    beam = _limited_tilt_beam(geometry, opt)
+    mu_frozen = False
     current_lr = opt.learning_rate
     var, system, v_opt = new_vertex_optimiser(x)
     records: list[dict[str, float]] = []
@@ -202,6 +219,14 @@ def reconstruct_shape(
                     g["lr"] = current_lr
         if it - 1 in opt.remesh_at and it > 1:
             xs = vertices_of(var, system).detach()
+            if beam is not None and not mu_frozen:
+                xs, mu_new, info = _isotropic_rescale(
+                    parts, xs, vpart, torch.cat([zero, mu_free.detach()]), beam, it - 1
+                )
+                events.append(info)
+                with torch.no_grad():
+                    mu_free.copy_(mu_new[1:])
+                mu_frozen = (it - 1) == max(opt.remesh_at)
             parts, info = _remesh_parts(
                 parts, xs.cpu().double().numpy(), it - 1, opt, first=(it - 1) == min(opt.remesh_at)
             )
@@ -212,7 +237,8 @@ def reconstruct_shape(
                 events.append(_check_nesting(parts, pairs, it - 1))
 
         if (
-            opt.estimate_attenuation
+            estimate
+            and not mu_frozen
             and opt.attenuation_refit_every
             and it > 1
             and it <= opt.lr_halve_at
@@ -257,9 +283,10 @@ def reconstruct_shape(
         loss.backward()
         t2 = time.perf_counter()
         v_opt.step()
-        mu_opt.step()
-        with torch.no_grad():
-            mu_free.clamp_(min=0.0)
+        if fit_mu and not mu_frozen:
+            mu_opt.step()
+            with torch.no_grad():
+                mu_free.clamp_(min=0.0)
         broken = out.num_broken
         with torch.no_grad():
             residual = float(torch.linalg.vector_norm(out.projections.detach() - y)) / max(
@@ -311,6 +338,93 @@ def reconstruct_shape(
         projections=None if last_proj is None else last_proj.cpu().numpy(),
         broken_pixels=broken,
         seconds=time.perf_counter() - start,
+    )
+
+
+def _limited_tilt_beam(
+    geometry: Parallel3D | Cone3D, opt: ShapeOptions
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mean beam direction, in-plane lateral direction) where the isotropic estimate applies."""
+    if (
+        opt.attenuation_estimate != "isotropic"
+        or not opt.fit_attenuations
+        or not opt.remesh_at
+        or not isinstance(geometry, Parallel3D)
+    ):
+        return None
+    ang = np.asarray(geometry.angles, dtype=np.float64)
+    if np.degrees(ang.max() - ang.min()) >= opt.isotropic_max_range_deg:
+        return None
+    mean = float(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean()))
+    d = np.array([np.sin(mean), -np.cos(mean), 0.0])  # the rays travel along d (geometry.py)
+    lateral = np.array([np.cos(mean), np.sin(mean), 0.0])  # detector columns, in-plane
+    return d, lateral
+
+
+def _second_moments(v: np.ndarray, f: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Volume, centroid and central second-moment matrix of the solid a closed mesh bounds."""
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0  # tetrahedra with the origin
+    s = a + b + c
+    total = vol.sum()
+    centroid = (vol[:, None] * s).sum(axis=0) / 4.0 / total
+    outer = (
+        np.einsum("i,ij,ik->jk", vol, a, a)
+        + np.einsum("i,ij,ik->jk", vol, b, b)
+        + np.einsum("i,ij,ik->jk", vol, c, c)
+        + np.einsum("i,ij,ik->jk", vol, s, s)
+    ) / 20.0
+    return float(total), centroid, outer / total - np.outer(centroid, centroid)
+
+
+def _isotropic_rescale(parts, x, vpart, mu_n, beam, iteration):  # noqa: ANN001, ANN202
+    """Resolve the attenuation-vs-depth ambiguity of limited tilt with an isotropy prior.
+
+    Within a narrow tilt range the projections fix each surface's lateral shape and the products
+    (attenuation jump) x (chord length), but hardly its extent along the beam: a surface thinner
+    along the beam with a larger jump fits nearly as well, and the shrinking regularisers drive
+    the joint fit there. Rule: each surface's second moment along the mean beam direction is set
+    to its second moment along the in-plane lateral direction (well determined by the data), by
+    scaling its depth coordinates about its centroid by s, and its jump is divided by s, which
+    leaves the central projection unchanged (the projection mass, sum of p = sum jump x volume,
+    is kept exactly). The attenuations follow from the jumps along the nesting (outer parts
+    first).
+    """
+    d, lateral = beam
+    xs = x.detach().cpu().double().numpy().copy()
+    mu = mu_n.detach().cpu().double().numpy().copy()
+    jumps = {}
+    info: dict = {"event": "isotropic_attenuation", "iteration": iteration, "parts": []}
+    for i, p in enumerate(parts):
+        idx = np.nonzero(vpart == i)[0]
+        v = xs[idx]  # a part's vertices are contiguous and its faces index them locally
+        vol, c, cov = _second_moments(v, p.faces)
+        depth = float(d @ cov @ d)
+        side = float(lateral @ cov @ lateral)
+        factor = math.sqrt(side / depth) if depth > 0 and side > 0 and vol > 0 else 1.0
+        offset = (v - c) @ d
+        xs[idx] = v + np.outer((factor - 1.0) * offset, d)
+        jumps[i] = (mu[p.inside] - mu[p.outside]) / factor
+        info["parts"].append({"label": p.inside, "depth_scale": factor})
+    done = {0}
+    pending = list(range(len(parts)))
+    while pending:
+        progressed = False
+        for i in list(pending):
+            p = parts[i]
+            if p.outside in done:
+                mu[p.inside] = mu[p.outside] + jumps[i]
+                done.add(p.inside)
+                pending.remove(i)
+                progressed = True
+        if not progressed:
+            break
+    mu = np.clip(mu, 0.0, None)
+    info["attenuations_normalised"] = mu[1:].tolist()
+    return (
+        torch.as_tensor(xs, dtype=x.dtype, device=x.device),
+        torch.as_tensor(mu, dtype=mu_n.dtype, device=mu_n.device),
+        info,
     )
 
 

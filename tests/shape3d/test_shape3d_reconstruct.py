@@ -172,3 +172,73 @@ def test_mesh_part_volume_of_nested_materials():
     vols = res.volumes()
     assert vols[2] == pytest.approx(mesh_volume(vi, fi))
     assert vols[1] == pytest.approx(mesh_volume(vo, fo) - mesh_volume(vi, fi))
+
+
+def test_known_attenuations_are_held_fixed():
+    geo = _geometry(16, np.linspace(-18, 18, 7))
+    v, f = icosphere(1.0, 4)
+    v = v * np.array([0.6, 0.45, 0.5])
+    data = raycast_mesh(v, f, 1.5, geo, supersample=2)
+    opt = ShapeOptions(
+        iterations=40,
+        remesh_at=(),
+        learning_rate=0.02,
+        lr_halve_at=30,
+        edge=1.0,
+        laplacian=0.0,
+        attenuations=(1.5,),
+        fit_attenuations=False,
+    )
+    res = reconstruct_shape(data, geo, opt)
+    assert res.attenuations[1] == pytest.approx(1.5, rel=1e-6)
+    assert all(r["mu_1"] == pytest.approx(1.5, rel=1e-6) for r in res.convergence)
+    assert res.convergence[-1]["residual"] < 0.5 * res.convergence[0]["residual"]
+    with pytest.raises(ValueError, match="needs the attenuations"):
+        reconstruct_shape(data, geo, ShapeOptions(iterations=1, fit_attenuations=False))
+
+
+def test_params_validate_known_attenuations():
+    from pydantic import ValidationError
+
+    from workers.params.shape3d import Shape3DParams
+
+    p = Shape3DParams(template="nested", attenuations=[1.0, 2.5], fit_attenuations=False)
+    assert p.fit_attenuations is False
+    with pytest.raises(ValidationError, match="needs the attenuations"):
+        Shape3DParams(fit_attenuations=False)
+    with pytest.raises(ValidationError, match="attenuation"):
+        Shape3DParams(template="nested", attenuations=[1.0])
+
+
+def test_isotropic_attenuation_rule_keeps_the_mass_and_rounds_the_depth():
+    from algorithms.shape3d.reconstruct import _isotropic_rescale, _limited_tilt_beam
+
+    narrow = _geometry(16, np.linspace(-18, 18, 7))
+    full = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
+    opt = ShapeOptions(attenuation_estimate="isotropic")
+    assert _limited_tilt_beam(full, opt) is None
+    assert _limited_tilt_beam(narrow, ShapeOptions(attenuation_estimate="joint")) is None
+    assert _limited_tilt_beam(narrow, ShapeOptions(fit_attenuations=False)) is None
+    beam = _limited_tilt_beam(narrow, opt)
+    assert beam is not None
+    np.testing.assert_allclose(beam[0], [0.0, -1.0, 0.0], atol=1e-12)  # rays along -y at 0 deg
+    v, f = icosphere(1.0, 3)
+    outer = MeshPart(v * np.array([0.5, 0.25, 0.4]), f, 1, 0)  # thin along the beam
+    inner = MeshPart(v * np.array([0.2, 0.1, 0.2]), f, 2, 1)
+    parts = [outer, inner]
+    x = torch.tensor(np.concatenate([outer.vertices, inner.vertices]))
+    vpart = np.repeat([0, 1], len(v))
+    mu = torch.tensor([0.0, 2.0, 5.0], dtype=torch.float64)
+    xs, mu_new, info = _isotropic_rescale(parts, x, vpart, mu, beam, 60)
+    xs = xs.numpy()
+    assert np.ptp(xs[: len(v), 1]) == pytest.approx(np.ptp(xs[: len(v), 0]), rel=0.02)
+    assert np.ptp(xs[len(v) :, 1]) == pytest.approx(np.ptp(xs[len(v) :, 0]), rel=0.02)
+    # jumps divided by the depth scale (2): shell 2 -> 1, core jump 3 -> 1.5
+    assert float(mu_new[1]) == pytest.approx(1.0, rel=0.02)
+    assert float(mu_new[2]) == pytest.approx(2.5, rel=0.02)
+    mass = 2.0 * mesh_volume(outer.vertices, f) + 3.0 * mesh_volume(inner.vertices, f)
+    new_mass = float(mu_new[1]) * mesh_volume(xs[: len(v)], f) + float(
+        mu_new[2] - mu_new[1]
+    ) * mesh_volume(xs[len(v) :], f)
+    assert new_mass == pytest.approx(mass, rel=1e-9)
+    assert [p["depth_scale"] for p in info["parts"]] == pytest.approx([2.0, 2.0], rel=0.02)

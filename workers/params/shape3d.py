@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams
 
@@ -46,9 +46,37 @@ class Shape3DParams(AlgorithmParams):
     ] = 20000
     attenuations: Annotated[
         list[float] | None,
-        Field(max_length=8, description="initial attenuation per label >= 1 (None: least squares)"),
+        Field(
+            max_length=8,
+            description="attenuation per label >= 1 (None: least squares); initial or fixed",
+        ),
     ] = None
+    fit_attenuations: bool = Field(
+        True,
+        description="fit the attenuations jointly; false holds the given attenuations fixed "
+        "(known materials: recommended at limited tilt)",
+    )
+    attenuation_estimate: Literal["joint", "isotropic"] = Field(
+        "isotropic",
+        description="how fitted attenuations are estimated: jointly with the surfaces, or "
+        "(tilt range < 90 deg, parallel beam) with each surface's extent along the beam set to "
+        "its in-plane lateral extent",
+    )
     voxelize: bool = Field(False, description="also write segmentation.h5 on the volume grid")
+
+    @model_validator(mode="after")
+    def _known_attenuations(self) -> Shape3DParams:
+        if self.attenuations is not None and any(m < 0 for m in self.attenuations):
+            raise ValueError("attenuations must be >= 0")
+        if not self.fit_attenuations and self.attenuations is None:
+            raise ValueError("fit_attenuations=false needs the attenuations")
+        expected = {"sphere": 1, "torus": 1, "nested": 2}[self.template]
+        if self.attenuations is not None and len(self.attenuations) != expected:
+            raise ValueError(
+                f"template {self.template!r} has {expected} label(s): "
+                f"{expected} attenuation(s) expected, got {len(self.attenuations)}"
+            )
+        return self
 
 
 ENTRIES = [

@@ -39,6 +39,8 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         target_faces=params.target_faces,
         attenuations=None if params.attenuations is None else tuple(params.attenuations),
         estimate_attenuation=params.attenuations is None,
+        fit_attenuations=params.fit_attenuations,
+        attenuation_estimate=params.attenuation_estimate,
     )
 
 
