@@ -34,7 +34,12 @@ from algorithms.spectral.phantoms import (
     rod_references,
     test_phantoms,
 )
-from algorithms.spectral.screening import calibrate_scans, classify_scan
+from algorithms.spectral.screening import (
+    RefitInputs,
+    calibrate_scans,
+    classify_scan,
+    reconstruct_scan,
+)
 
 RESULTS = Path(__file__).parent / "results" / "spectral.json"
 LAMBDAS = {"linf_vtv": [0.1, 0.3, 1.0], "tnv": [1.0, 3.0, 10.0], "tv": [3.0, 10.0, 30.0]}
@@ -77,6 +82,9 @@ def _iters(method: str, n_proj: int, cap: int | None) -> int:
 
 
 METHODS_RUN = ["sirt", "tv", "tnv", "linf_vtv"]
+ESTIMATOR = "refit"  # --estimator: region LACs refitted to the data, or eroded means
+SPEED_TOL = 2e-3  # the screening setting: tol of reconstruct_scan's default (docs/spectral.md)
+TOL = 0.0  # --tol: PDHG stopping tolerance of quality/classification (0: run the iterations)
 SINGLE_LAMBDA: dict[str, float] | None = None  # --grid single: only these lambdas
 
 
@@ -165,16 +173,29 @@ def classification(
     out: dict[str, Any] = {}
     for method in METHODS_RUN:
         it = _iters(method, n_proj, cap)
-        scans = []
+        scans, refits = [], []
         for k, ph in enumerate(cal_set):
-            res, _, _ = _recon(ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=100 + k)
+            res, _, (op, _, p) = _recon(
+                ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=100 + k, tol=TOL
+            )
             scans.append((res.image.numpy() * factor, rod_references(ph)))
+            refits.append(RefitInputs(op, p.numpy(), factor))
         edges = cal_set[0].edges_kev
-        cal = calibrate_scans(scans, bin_centers(edges), energy_edges_kev=edges)
+        cal = calibrate_scans(
+            scans,
+            bin_centers(edges),
+            energy_edges_kev=edges,
+            refits=refits if ESTIMATOR == "refit" else None,
+        )
         rows = []
         for k, ph in enumerate(test_set):
-            res, _, _ = _recon(ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=200 + k)
-            regions, _, _ = classify_scan(res.image.numpy() * factor, cal, library, rules)
+            res, _, (op, _, p) = _recon(
+                ph, n_proj, method, lam.get(method, 1.0), it, sigma, seed=200 + k, tol=TOL
+            )
+            refit = RefitInputs(op, p.numpy(), factor) if ESTIMATOR == "refit" else None
+            regions, _, _ = classify_scan(
+                res.image.numpy() * factor, cal, library, rules, refit=refit
+            )
             for rod in ph.rods:
                 near = min(
                     regions,
@@ -191,7 +212,7 @@ def classification(
                     < rod.radius / 2
                 )
                 rho_ref, z_ref = rod.material.rho_e(), rod.material.z_eff(cal.zeff_exponent)
-                if ok and near["rho_e"]["value"] and near["z_eff"]["value"]:
+                if ok and near is not None and near["rho_e"]["value"] and near["z_eff"]["value"]:
                     d_rho = 100 * (near["rho_e"]["value"] / rho_ref - 1)
                     d_z = 100 * (near["z_eff"]["value"] / z_ref - 1)
                     match = near["match"]["material"]
@@ -227,93 +248,129 @@ def classification(
     return out
 
 
-def speed(
-    size: int,
-    conv_size: int,
-    n_proj: int,
-    lam: dict[str, float],
-    per_iter_iterations: int,
-    tol: float,
+def _end_to_end(
+    ph: SpectralPhantom, data: np.ndarray, cal: Any, method: str, lam: float, tol: float
 ) -> dict[str, Any]:
-    """Per-iteration time at ``size``, iterations/time to convergence at ``conv_size``, end to end.
+    """One bag slice, sinograms -> decision: reconstruct_scan + classify_scan (refit)."""
+    library, rules = build_library()
+    geometry = ph.geometry(data.shape[1])
+    factor = per_cm_factor("mm")
+    t0 = time.perf_counter()
+    images, res = reconstruct_scan(data, geometry, method=method, lam=lam, tol=tol)
+    t1 = time.perf_counter()
+    projector, _ = make_spectral_operators(geometry)
+    refit = RefitInputs(projector, data, factor) if ESTIMATOR == "refit" else None
+    _, decision, _ = classify_scan(images * factor, cal, library, rules, refit=refit)
+    t2 = time.perf_counter()
+    cc = float(correlation_per_bin(images, ph.image()).mean())
+    return {
+        "seconds": t2 - t0,
+        "reconstruct_s": t1 - t0,
+        "classify_s": t2 - t1,
+        "iterations": res.iterations,
+        "cc": cc,
+        "decision": decision["decision"],
+    }
 
-    End to end = operators (norm cached per geometry, as on a screening line) + reconstruction
-    with ``per_iter_iterations`` iterations + segmentation and classification; the time with
-    the converged iteration count is extrapolated from the per-iteration time (said so in the JSON).
-    """
+
+def speed(
+    size: int, n_proj: int, lam: dict[str, float], tol: float, repeats: int
+) -> dict[str, Any]:
+    """End to end at ``size`` (cold: first bag of the process; warm: a screening line's steady
+    state), and per iteration / to convergence for SIRT, TNV and L-inf VTV (fused engine), with
+    the generic engine's L-inf VTV iteration as the baseline of the same run."""
+    from algorithms.operators._sparse import clear_matrix_cache
     from algorithms.spectral.simcad import Reference, calibrate
 
-    library, rules = build_library()
-    out: dict[str, Any] = {"size": size, "conv_size": conv_size, "tol": tol}
-    for label, grid in (("full", size), ("conv", conv_size)):
-        ph = _phantom_set("test", grid)[0]
-        edges = ph.edges_kev
-        refs = [
-            Reference(
-                r.material.name, r.material.composition, r.material.density, r.material.lac(edges)
-            )
-            for ph_c in _phantom_set("calibration", 32)
-            for r in ph_c.rods
-        ]
-        cal = calibrate(refs, bin_centers(edges))
-        geometry = ph.geometry(n_proj)
-        data = add_noise(ph.sinograms(geometry), sigma=0.05, seed=11)
-        make_spectral_operators(geometry)  # warm the per-geometry norm cache
-        for method in ["sirt", "tnv", "linf_vtv"]:
-            start = time.perf_counter()
-            projector, gradient = make_spectral_operators(geometry)
-            p = torch.tensor(data, dtype=torch.float32)
-            if label == "full":
-                iterations, tol_used = per_iter_iterations, 0.0
-            else:
-                iterations, tol_used = (
-                    (_iters(method, n_proj, None) if method == "sirt" else 2000),
-                    tol,
-                )
-            t0 = time.perf_counter()
-            res = reconstruct_bins(
-                projector,
-                gradient,
-                p,
-                method=method,
-                lam=lam.get(method, 1.0),
-                iterations=iterations,
-                tol=tol_used,
-            )
-            t1 = time.perf_counter()
-            classify_scan(res.image.numpy() * 10.0, cal, library, rules)
-            t2 = time.perf_counter()
-            row = out.setdefault(method, {})
-            if label == "full":
-                row["per_iteration_s"] = (t1 - t0) / res.iterations
-                row["setup_s"] = t0 - start
-                row["classify_s"] = t2 - t1
-                row["end_to_end_s_measured"] = t2 - start
-                row["iterations_measured"] = res.iterations
-            else:
-                row["conv_iterations"] = res.iterations
-                row["conv_seconds"] = t1 - t0
-                row["conv_per_iteration_s"] = (t1 - t0) / res.iterations
-        print(f"  speed ({label}, {grid}^2) done", flush=True)
-    for method in ["sirt", "tnv", "linf_vtv"]:
-        row = out[method]
-        n_conv = row["conv_iterations"]
-        row["end_to_end_s_extrapolated"] = (
-            row["setup_s"] + row["classify_s"] + n_conv * row["per_iteration_s"]
+    ph = _phantom_set("test", size)[0]
+    edges = ph.edges_kev
+    refs = [
+        Reference(
+            r.material.name, r.material.composition, r.material.density, r.material.lac(edges)
         )
-        row["per_iteration_vs_sirt"] = row["per_iteration_s"] / out["sirt"]["per_iteration_s"]
+        for ph_c in _phantom_set("calibration", 32)
+        for r in ph_c.rods
+    ]
+    cal = calibrate(refs, bin_centers(edges))
+    geometry = ph.geometry(n_proj)
+    data = add_noise(ph.sinograms(geometry), sigma=0.05, seed=11).astype(np.float32)
+    out: dict[str, Any] = {
+        "size": size,
+        "projections": n_proj,
+        "tol": tol,
+        "threads": torch.get_num_threads(),
+    }
+    clear_matrix_cache()
+    cold = _end_to_end(ph, data, cal, "linf_vtv", lam["linf_vtv"], tol)
+    warm = [_end_to_end(ph, data, cal, "linf_vtv", lam["linf_vtv"], tol) for _ in range(repeats)]
+    out["end_to_end_cold"] = cold
+    out["end_to_end_warm"] = min(warm, key=lambda r: r["seconds"])
+    print(
+        f"  end to end {size}^2, {n_proj} projections, tol {tol}: cold {cold['seconds']:.2f} s, "
+        f"warm {out['end_to_end_warm']['seconds']:.2f} s ({out['end_to_end_warm']['iterations']} "
+        f"iterations, r = {out['end_to_end_warm']['cc']:.4f}, {out['end_to_end_warm']['decision']})",
+        flush=True,
+    )
+    projector, gradient = make_spectral_operators(geometry)
+    p = torch.from_numpy(data)
+    for method in ["sirt", "tnv", "linf_vtv"]:
+        row: dict[str, Any] = {}
+        per_it = 20
+        t0 = time.perf_counter()
+        res = reconstruct_bins(
+            projector,
+            gradient,
+            p,
+            method=method,
+            lam=lam.get(method, 1.0),
+            iterations=per_it,
+            tol=0.0,
+        )
+        row["per_iteration_s"] = (time.perf_counter() - t0) / res.iterations
+        t0 = time.perf_counter()
+        res = reconstruct_bins(
+            projector,
+            gradient,
+            p,
+            method=method,
+            lam=lam.get(method, 1.0),
+            iterations=_iters(method, n_proj, None) if method == "sirt" else 2000,
+            tol=tol,
+        )
+        row["conv_seconds"] = time.perf_counter() - t0
+        row["conv_iterations"] = res.iterations
+        row["conv_cc"] = float(correlation_per_bin(res.image, ph.image()).mean())
+        out[method] = row
         print(
-            f"  speed {method:9s}: {size}^2 {row['per_iteration_s'] * 1e3:.0f} ms/iteration "
-            f"({row['per_iteration_vs_sirt']:.2f}x SIRT); {conv_size}^2 to tol {tol}: "
-            f"{n_conv} iterations, {row['conv_seconds']:.2f} s; {size}^2 end to end with {n_conv} "
-            f"iterations ~{row['end_to_end_s_extrapolated']:.1f} s",
+            f"  {method:9s}: {row['per_iteration_s'] * 1e3:.1f} ms/iteration; to tol {tol}: "
+            f"{row['conv_iterations']} iterations, {row['conv_seconds']:.2f} s, r = {row['conv_cc']:.4f}",
             flush=True,
         )
+    t0 = time.perf_counter()
+    res = reconstruct_bins(
+        projector,
+        gradient,
+        p,
+        method="linf_vtv",
+        lam=lam["linf_vtv"],
+        iterations=5,
+        tol=0.0,
+        engine="generic",
+    )
+    out["generic_linf_vtv_per_iteration_s"] = (time.perf_counter() - t0) / res.iterations
     out["linf_vtv_vs_tnv_per_iteration"] = (
         out["linf_vtv"]["per_iteration_s"] / out["tnv"]["per_iteration_s"]
     )
     out["linf_vtv_vs_tnv_to_convergence"] = (
         out["linf_vtv"]["conv_seconds"] / out["tnv"]["conv_seconds"]
+    )
+    out["fused_speedup_per_iteration"] = (
+        out["generic_linf_vtv_per_iteration_s"] / out["linf_vtv"]["per_iteration_s"]
+    )
+    print(
+        f"  generic engine L-inf VTV {out['generic_linf_vtv_per_iteration_s'] * 1e3:.0f} ms/iteration "
+        f"({out['fused_speedup_per_iteration']:.1f}x the fused one)",
+        flush=True,
     )
     return out
 
@@ -328,9 +385,16 @@ def main(argv: list[str] | None = None) -> int:
         "--cap", type=int, default=None, help="cap on the iterations (default Table 1)"
     )
     parser.add_argument("--speed-size", type=int, default=256)
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads (torch and numba)")
     parser.add_argument("--methods", default="sirt,tv,tnv,linf_vtv", help="comma list of methods")
     parser.add_argument(
         "--grid", choices=["sweep", "single"], default="sweep", help="lambda sweep or one lambda"
+    )
+    parser.add_argument(
+        "--estimator", choices=["refit", "mean"], default="refit", help="region LAC estimator"
+    )
+    parser.add_argument(
+        "--tol", type=float, default=0.0, help="PDHG tolerance (quality/classification)"
     )
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON path")
     parser.add_argument(
@@ -345,12 +409,13 @@ def main(argv: list[str] | None = None) -> int:
         help="comma list of sections to skip (quality,noisy,classification,speed)",
     )
     args = parser.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     size = args.size or (64 if args.quick else 128)
     cap = args.cap if args.cap is not None else (100 if args.quick else None)
     projections = [7, 12] if args.quick else [7, 12, 36]
     skip = set(filter(None, args.skip.split(",")))
-    global METHODS_RUN, SINGLE_LAMBDA  # noqa: PLW0603 - command-line switches of a script
+    global METHODS_RUN, SINGLE_LAMBDA, ESTIMATOR, TOL  # noqa: PLW0603 - command-line switches
+    ESTIMATOR, TOL = args.estimator, args.tol
     METHODS_RUN = [m for m in ["sirt", "tv", "tnv", "linf_vtv"] if m in args.methods.split(",")]
     results: dict[str, Any] = {
         "size": size,
@@ -378,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
         results["classification"] = classification(size, 7, cap, lam, 0.05)
     if "speed" not in skip:
         print(f"== speed: {args.speed_size}^2, 15 bins, 7 projections ==", flush=True)
-        results["speed"] = speed(args.speed_size, size, 7, lam, 5 if args.quick else 10, 1e-3)
+        results["speed"] = speed(args.speed_size, 7, lam, SPEED_TOL, 3)
     _print_tables(results)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1, default=float))
@@ -411,7 +476,9 @@ def _print_tables(results: dict[str, Any]) -> None:
     if "speed" in results:
         sp = results["speed"]
         print(
-            f"\nspeed: Linf-VTV / TNV per iteration {sp['linf_vtv_vs_tnv_per_iteration']:.3f}, to convergence {sp['linf_vtv_vs_tnv_to_convergence']:.3f}; end to end Linf-VTV ~{sp['linf_vtv']['end_to_end_s_extrapolated']:.1f} s (target 2 s)"
+            f"\nspeed: Linf-VTV / TNV per iteration {sp['linf_vtv_vs_tnv_per_iteration']:.3f}, "
+            f"to convergence {sp['linf_vtv_vs_tnv_to_convergence']:.3f}; end to end Linf-VTV "
+            f"warm {sp['end_to_end_warm']['seconds']:.2f} s, cold {sp['end_to_end_cold']['seconds']:.2f} s (target 2 s)"
         )
 
 

@@ -130,8 +130,13 @@ def classify_regions(
     library: list[Material],
     rules: dict[str, Any],
     erosion: int = 2,
+    region_lacs: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Per-region classification entries (contract §3) and the decision {"decision", "reason"}."""
+    """Per-region classification entries (contract §3) and the decision {"decision", "reason"}.
+
+    ``region_lacs``: (lac, standard error), each (regions, bins) in 1/cm, from
+    ``refit_region_lacs``; without it a region's LACs are its eroded mean.
+    """
     if lac_images_per_cm.shape[0] != calibration.bins:
         return [], {
             "decision": "abort",
@@ -151,6 +156,8 @@ def classify_regions(
         if not mask.any():
             continue
         mean, std, sem, count = region_statistics(lac_images_per_cm, mask, erosion)
+        if region_lacs is not None:
+            mean, sem = region_lacs[0][label - 1], region_lacs[1][label - 1]
         est = estimate(calibration, mean, sem)
         match = nearest_material(est.rho_e, est.z_eff, library, calibration.zeff_exponent)
         rows, cols = np.nonzero(mask)
@@ -214,3 +221,83 @@ def classify_regions(
 def _finite(value: float) -> float | None:
     """JSON has no NaN/inf: report them as null."""
     return float(value) if math.isfinite(value) else None
+
+
+ESTIMATORS = ("refit", "mean")
+
+
+def region_templates(
+    mean_image: np.ndarray, labels: np.ndarray, erosion: int = 2, reach: int = 2
+) -> np.ndarray:
+    """Soft occupancy templates (regions, ny, nx) of the labelled regions for the LAC refit.
+
+    Each region's template is the bin-mean image divided by the region's level (the median over
+    its core, the region eroded by ``erosion``), clipped to [0, 1], on the region grown by
+    ``reach`` pixels (every grown pixel goes to its nearest region). A blurred edge then keeps
+    the fraction of the object it holds, so the template's area is the object's to sub-pixel
+    precision, not the threshold's pixel count.
+    """
+    count = int(labels.max())
+    ny, nx = labels.shape
+    if count == 0:
+        return np.zeros((0, ny, nx), dtype=np.float32)
+    dist, (ri, ci) = ndimage.distance_transform_edt(labels == 0, return_indices=True)
+    grown = labels[ri, ci]
+    grown[dist > reach] = 0
+    out = np.zeros((count, ny, nx), dtype=np.float32)
+    for label in range(1, count + 1):
+        mask = labels == label
+        core = ndimage.binary_erosion(mask, iterations=erosion) if erosion > 0 else mask
+        if core.sum() < 4:
+            core = mask
+        level = float(np.median(mean_image[core]))
+        support = grown == label
+        if level <= 0:
+            out[label - 1][mask] = 1.0
+            continue
+        t = np.clip(mean_image / level, 0.0, 1.0)
+        t[core] = 1.0
+        out[label - 1][support] = t[support]
+    return out
+
+
+def refit_region_lacs(
+    images: np.ndarray,
+    labels: np.ndarray,
+    forward: Any,
+    sinograms: np.ndarray,
+    erosion: int = 2,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-region LACs per bin fitted to the measured line integrals (data-consistent debiasing).
+
+    The regularised reconstruction shrinks the contrast of small regions and streaks bias their
+    means; the segmentation, though, is good. So keep the regions' shapes (soft templates, see
+    ``region_templates``) and the reconstruction outside them, and solve, per bin k,
+    min_a ||sum_r a_rk A t_r - (p_k - A u_k^rest)||^2 (least squares, a few unknowns per bin,
+    thousands of rays): the LAC of a region is then what the data say it is, whatever the
+    regulariser did to it. ``forward`` maps (regions or bins, ny, nx) images to their
+    (…, angles, detector) projections in the sinograms' units; ``images`` are in those units too.
+    Returns (lac (regions, bins), standard error (regions, bins)).
+    """
+    bins = images.shape[0]
+    count = int(labels.max())
+    if count == 0:
+        return np.zeros((0, bins)), np.zeros((0, bins))
+    templates = region_templates(images.mean(axis=0), labels, erosion)
+    # everything outside the regions' grown supports is taken from the reconstruction as is
+    outside = ~np.any(templates > 0, axis=0)
+    rest = images * outside[None]
+    t_proj = np.asarray(forward(templates), dtype=np.float64).reshape(count, -1).T  # (rays, R)
+    data = np.asarray(sinograms, dtype=np.float64).reshape(bins, -1)
+    data = data - np.asarray(forward(rest.astype(np.float32)), dtype=np.float64).reshape(bins, -1)
+    gram = t_proj.T @ t_proj
+    coef, *_ = np.linalg.lstsq(t_proj, data.T, rcond=None)  # (R, bins)
+    resid = data.T - t_proj @ coef
+    dof = max(t_proj.shape[0] - count, 1)
+    s2 = (resid * resid).sum(axis=0) / dof  # (bins,)
+    try:
+        inv = np.linalg.inv(gram)
+    except np.linalg.LinAlgError:
+        inv = np.linalg.pinv(gram)
+    sem = np.sqrt(np.clip(np.diag(inv), 0.0, None)[:, None] * s2[None, :])
+    return coef, sem

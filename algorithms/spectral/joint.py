@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from algorithms.operators._sparse import SparseProjector
 from algorithms.operators.base import LinearOperator, power_norm, resolve_device
 from algorithms.operators.gradient import Gradient2D
 from algorithms.operators.projector import make_projector
@@ -63,10 +64,7 @@ def make_spectral_operators(
     key = (geometry, str(projector.device))
     if key in _NORMS:
         projector._norm_cache = _NORMS[key]
-    else:
-        if len(_NORMS) > 32:
-            _NORMS.clear()
-        _NORMS[key] = projector_norm(projector)
+    projector._norm_key = key  # type: ignore[attr-defined]  # projector_norm() computes ||A|| lazily and keeps it per geometry
     if len(projector.domain_shape) != 2:
         raise ValueError(
             f"spectral reconstruction is 2D (one slice); the volume has shape {projector.domain_shape}"
@@ -83,6 +81,11 @@ def projector_norm(projector: LinearOperator, iterations: int = 20) -> float:
     """
     if projector._norm_cache is None:
         projector._norm_cache = 1.01 * power_norm(projector, iterations=iterations)
+        key = getattr(projector, "_norm_key", None)
+        if key is not None:
+            if len(_NORMS) > 32:
+                _NORMS.clear()
+            _NORMS[key] = projector._norm_cache
     return projector._norm_cache
 
 
@@ -154,13 +157,20 @@ def reconstruct_bins(
     nonneg: bool = True,
     x0: torch.Tensor | None = None,
     callback: Callback | None = None,
+    engine: str = "auto",
+    steps: str | None = None,
 ) -> ReconResult:
     """Reconstruct all bins (sinograms (bins, *range)) -> image (bins, *domain) in attenuation per unit.
 
-    PDHG (the recon engine) on K = (A, D), f = (lam/2 ||. - p||^2, R), g = indicator(u >= 0),
-    with the paper's step sizes (Algorithm 1).
+    PDHG on K = (A, D), f = (lam/2 ||. - p||^2, R), g = indicator(u >= 0).
     Stops after ``iterations`` (default: paper D Table 1) or when the relative primal and dual
     residuals (the engine's, the analogue of eq. 19-20) both fall below ``tol``.
+
+    ``engine``: ``"fused"`` runs the numba kernels of ``fastpdhg`` (CPU, sparse-matrix 2D
+    projectors: one pass per operator block, bins innermost), ``"generic"`` the foundation's
+    PDHG engine; ``"auto"`` picks fused where it applies. ``steps``: ``"diagonal"`` (the fused
+    default: Pock-Chambolle diagonal preconditioning with the primal/dual balance rule of
+    ``fused_balance``) or ``"scalar"`` (paper D Algorithm 1; the generic engine's only choice).
     """
     if method not in METHODS:
         raise ValueError(f"unknown regularizer {method!r}; known: {', '.join(METHODS)}")
@@ -176,6 +186,17 @@ def reconstruct_bins(
     n_iter = default_iterations(method, num_angles) if iterations is None else int(iterations)
     if method == "sirt":
         return sirt_bins(projector, sinograms, n_iter, nonneg=nonneg, callback=callback)
+    if engine not in ("auto", "fused", "generic"):
+        raise ValueError(f"engine must be 'auto', 'fused' or 'generic', got {engine!r}")
+    fusable = fused_applies(projector, sinograms)
+    if engine == "fused" and not fusable:
+        raise ValueError("the fused engine needs a 2D sparse-matrix projector on the CPU")
+    if engine != "generic" and fusable:
+        return _reconstruct_fused(
+            projector, sinograms, method, lam, n_iter, tol, nonneg, x0, callback, steps
+        )
+    if steps not in (None, "scalar"):
+        raise ValueError("the generic engine uses Algorithm 1's scalar steps only")
     bins = int(sinograms.shape[0])
     norm_a, norm_d = projector_norm(projector), GRADIENT_2D_NORM
     K = BlockOperator([_Batched(projector, bins), _Batched(gradient, bins)])  # noqa: N806
@@ -197,6 +218,94 @@ def reconstruct_bins(
         callback=callback,
         stage=method,
     )
+
+
+def fused_applies(projector: LinearOperator, sinograms: torch.Tensor) -> bool:
+    """True when the fused CPU kernels can run: a 2D sparse-matrix projector on the CPU."""
+    return (
+        isinstance(projector, SparseProjector)
+        and projector.device.type == "cpu"
+        and len(projector.domain_shape) == 2
+        and sinograms.device.type == "cpu"
+    )
+
+
+BALANCE_WARM_START = 5  # SIRT iterations of the warm start (also used for the balance rule)
+BALANCE_FACTOR = 10.0
+
+
+def fused_balance(warm_start: np.ndarray) -> float:
+    """Primal/dual step balance of the diagonal PDHG: 10 x the peak of the bin-mean warm start.
+
+    Preconditioned PDHG converges fastest when tau/sigma matches the ratio of the primal to
+    the dual variables' sizes; the regulariser's dual lives in the unit ball, so the ratio
+    scales with the image's attenuation level. Five SIRT iterations reach ~40 % of the peak
+    LAC on these scans; the factor 10 (so ~4x the peak LAC) was the best of 0.5x/1x/2x at
+    128^2 and 256^2 (docs/spectral.md). The rule follows the data's units, so it needs no
+    tuning per unit system or material set.
+    """
+    peak = float(np.max(warm_start.mean(axis=-1))) if warm_start.size else 0.0
+    return BALANCE_FACTOR * peak if peak > 0 else 1.0
+
+
+def _reconstruct_fused(
+    projector: LinearOperator,
+    sinograms: torch.Tensor,
+    method: str,
+    lam: float,
+    n_iter: int,
+    tol: float,
+    nonneg: bool,
+    x0: torch.Tensor | None,
+    callback: Callback | None,
+    steps: str | None,
+) -> ReconResult:
+    from algorithms.spectral import fastpdhg
+
+    fastpdhg.threads()
+    op = fastpdhg.FastOperator.for_projector(projector)
+    bins = int(sinograms.shape[0])
+    p = np.ascontiguousarray(sinograms.detach().to(torch.float32).numpy().reshape(bins, -1).T)
+    warm = fastpdhg.sirt(op, p, BALANCE_WARM_START, nonneg=nonneg)
+    start = warm if x0 is None else np.moveaxis(x0.detach().cpu().numpy(), 0, -1)
+    steps = steps or "diagonal"
+
+    def report(it: int, record: dict[str, float], u: np.ndarray) -> bool:
+        if callback is None:
+            return False
+        state = IterationState(
+            it,
+            n_iter,
+            {k: v for k, v in record.items() if k != "iteration"},
+            estimate=lambda: torch.from_numpy(np.ascontiguousarray(np.moveaxis(u, -1, 0))),
+            stage=method,
+        )
+        return notify(callback, state)
+
+    stopped: list[bool] = []
+
+    def report_and_flag(it: int, record: dict[str, float], u: np.ndarray) -> bool:
+        stop = report(it, record, u)
+        if stop:
+            stopped.append(True)
+        return stop
+
+    u, records, _ = fastpdhg.pdhg_spectral(
+        op,
+        p,
+        method=method,
+        lam=lam,
+        iterations=n_iter,
+        tol=tol,
+        nonneg=nonneg,
+        steps=steps,
+        balance=fused_balance(warm) if steps == "diagonal" else 1.0,
+        norm_a=projector_norm(projector) if steps == "scalar" else None,
+        x0=start,
+        callback=report_and_flag,
+    )
+    image = torch.from_numpy(np.ascontiguousarray(np.moveaxis(u, -1, 0)))
+    return ReconResult(image=image, convergence=records, stopped_early=bool(stopped))
 
 
 def objective_terms(

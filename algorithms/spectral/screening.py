@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -12,6 +13,7 @@ from algorithms.recon.result import ReconResult
 from algorithms.spectral.classify import (
     circular_mask,
     classify_regions,
+    refit_region_lacs,
     region_statistics,
     segment_regions,
 )
@@ -30,6 +32,7 @@ def reconstruct_scan(
     tol: float = 1e-4,
     device: str = "cpu",
     callback: Callback | None = None,
+    engine: str = "auto",
 ) -> tuple[np.ndarray, ReconResult]:
     """(bins, angles, detector) line integrals -> (bins, ny, nx) float32 LACs per geometry unit."""
     data = np.asarray(sinograms, dtype=np.float32)
@@ -50,6 +53,7 @@ def reconstruct_scan(
         iterations=iterations,
         tol=tol,
         callback=callback,
+        engine=engine,
     )
     return result.image.detach().cpu().numpy().astype(np.float32), result
 
@@ -96,18 +100,65 @@ def parse_references(references: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def measure_references(
-    images_per_cm: np.ndarray, references: list[dict[str, Any]], erosion: int = 2
+    images_per_cm: np.ndarray,
+    references: list[dict[str, Any]],
+    erosion: int = 2,
+    refit: RefitInputs | None = None,
 ) -> list[Reference]:
-    """Mean LACs inside each reference's circular ROI (eroded) -> SIMCAD references."""
+    """LACs of each reference -> SIMCAD references.
+
+    Without ``refit``: the mean inside the reference's circular ROI (eroded). With it: the
+    scan is segmented like a bag (``classify_scan``), the region that holds most of the ROI is
+    the reference's, and its LACs are refitted to the sinograms (``refit_region_lacs``), so
+    calibration and classification measure LACs the same way; an ROI on no region falls back
+    to its mean.
+    """
     shape = images_per_cm.shape[1:]
+    labels = lacs = None
+    if refit is not None:
+        labels = segment_regions(images_per_cm, refit.threshold, refit.min_region_pixels)
+        lacs = refit.region_lacs(images_per_cm, labels, erosion)
     refs = []
     for ref in parse_references(references):
         mask = circular_mask(shape, tuple(ref["center"]), ref["radius"])  # type: ignore[arg-type]
         if mask.sum() == 0:
             raise ValueError(f"reference {ref['name']!r}: its roi lies outside the {shape} volume")
         mean, std, _, count = region_statistics(images_per_cm, mask, erosion)
+        if labels is not None and lacs is not None:
+            inside = labels[mask]
+            hits = np.bincount(inside, minlength=int(labels.max()) + 1)
+            hits[0] = 0
+            label = int(np.argmax(hits))
+            if label > 0 and hits[label] >= 0.5 * mask.sum():
+                mean, sem = lacs[0][label - 1], lacs[1][label - 1]
+                # the refit's standard error, expressed as a per-pixel spread for the weights
+                std = sem * np.sqrt(max(count, 1))
         refs.append(Reference(ref["name"], ref["formula"], ref["density"], mean, std, count))
     return refs
+
+
+@dataclass(frozen=True)
+class RefitInputs:
+    """What the LAC refit needs: the scan's projector (volume -> line integrals), its sinograms
+    (bins, angles, detector), the images' per-unit -> per-cm factor and the segmentation setting."""
+
+    projector: Any
+    sinograms: np.ndarray
+    per_cm: float
+    threshold: float = 0.05
+    min_region_pixels: int = 20
+
+    def region_lacs(
+        self, images_per_cm: np.ndarray, labels: np.ndarray, erosion: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        def forward(x: np.ndarray) -> np.ndarray:
+            t = torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+            return self.projector.forward(t).detach().cpu().numpy()
+
+        lac, sem = refit_region_lacs(
+            images_per_cm / self.per_cm, labels, forward, self.sinograms, erosion
+        )
+        return lac * self.per_cm, sem * self.per_cm
 
 
 def calibrate_scans(
@@ -117,11 +168,16 @@ def calibrate_scans(
     energy_edges_kev: np.ndarray | None = None,
     zeff_exponent: float | str = "self-consistent",
     erosion: int = 2,
+    refits: list[RefitInputs] | None = None,
 ) -> Calibration:
-    """Calibrate on one or more reconstructed scans (images in 1/cm, their references)."""
+    """Calibrate on one or more reconstructed scans (images in 1/cm, their references).
+
+    ``refits``: one ``RefitInputs`` per scan to refit the references' LACs to the data.
+    """
     refs: list[Reference] = []
-    for images, references in scans:
-        refs.extend(measure_references(images, references, erosion))
+    for k, (images, references) in enumerate(scans):
+        refit = None if refits is None else refits[k]
+        refs.extend(measure_references(images, references, erosion, refit))
     return calibrate(
         refs, energy_kev, zeff_exponent=zeff_exponent, energy_edges_kev=energy_edges_kev
     )
@@ -135,10 +191,16 @@ def classify_scan(
     *,
     threshold: float = 0.05,
     erosion: int = 2,
+    refit: RefitInputs | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any], np.ndarray]:
-    """Segment, estimate and decide: (regions, decision, labels)."""
+    """Segment, estimate and decide: (regions, decision, labels).
+
+    With ``refit`` each region's LACs are refitted to the sinograms (``refit_region_lacs``);
+    without it they are the region's eroded mean.
+    """
     labels = segment_regions(images_per_cm, threshold, int(rules.get("min_region_pixels", 20)))
+    lacs = None if refit is None else refit.region_lacs(images_per_cm, labels, erosion)
     regions, decision = classify_regions(
-        images_per_cm, labels, calibration, library, rules, erosion
+        images_per_cm, labels, calibration, library, rules, erosion, region_lacs=lacs
     )
     return regions, decision, labels

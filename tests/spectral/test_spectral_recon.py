@@ -49,13 +49,36 @@ def test_pdhg_objective_decreases_and_residuals_fall(method):
     geometry = ph.geometry(8)
     projector, gradient = make_spectral_operators(geometry)
     p = torch.tensor(ph.sinograms(geometry), dtype=torch.float32)
-    res = reconstruct_bins(projector, gradient, p, method=method, lam=5.0, iterations=80, tol=0)
+    res = reconstruct_bins(
+        projector, gradient, p, method=method, lam=5.0, iterations=80, tol=0, engine="generic"
+    )
     objective = [r["objective"] for r in res.convergence]
     residual = [r["residual"] for r in res.convergence]
     assert objective[-1] < 0.2 * objective[0]
     assert np.mean(objective[-10:]) <= np.mean(objective[30:40]) + 1e-6
     assert residual[-1] < 0.2 * residual[1]
     assert float(res.image.min()) >= 0.0  # non-negativity
+
+
+@pytest.mark.parametrize("method", ["linf_vtv", "tnv", "tv"])
+def test_fused_engine_reaches_the_generic_engines_minimum(method):
+    """Same problem, both engines: objective falls, residuals fall, the minimisers agree."""
+    ph = _tiny_phantom(16)
+    geometry = ph.geometry(8)
+    projector, gradient = make_spectral_operators(geometry)
+    p = torch.tensor(ph.sinograms(geometry), dtype=torch.float32)
+    kwargs = {"method": method, "lam": 5.0, "tol": 0}
+    fused = reconstruct_bins(projector, gradient, p, iterations=1500, engine="fused", **kwargs)
+    generic = reconstruct_bins(projector, gradient, p, iterations=1500, engine="generic", **kwargs)
+    objective = [r["objective"] for r in fused.convergence]
+    residual = [r["residual"] for r in fused.convergence]
+    assert np.mean(objective[-10:]) < np.mean(objective[:10])
+    assert residual[-1] < 0.05 * residual[1]
+    assert float(fused.image.min()) >= 0.0
+    a, b = fused.image.numpy(), generic.image.numpy()
+    assert np.abs(a - b).max() < 0.05 * np.abs(b).max()
+    # the fused records' objective is the engine's definition
+    assert objective[-1] == pytest.approx(generic.convergence[-1]["objective"], rel=0.02)
 
 
 @pytest.mark.slow
@@ -108,5 +131,7 @@ def test_bad_inputs_are_rejected():
         reconstruct_bins(projector, gradient, torch.zeros((3, 5, 16)))
     with pytest.raises(ValueError, match="lambda"):
         reconstruct_bins(projector, gradient, p, lam=0.0)
+    with pytest.raises(ValueError, match="engine"):
+        reconstruct_bins(projector, gradient, p, engine="gpu")
     with pytest.raises(ValueError):
         correlation_per_bin(np.zeros((2, 3, 3)), np.zeros((2, 4, 4)))

@@ -96,3 +96,21 @@ def test_lcurve_corner_finds_the_elbow():
     assert lcurve_corner(residual, regulariser) == 2
     with pytest.raises(ValueError):
         lcurve_corner([1.0, 2.0], [2.0, 1.0])
+
+
+def test_fused_kernels_projections_match_the_references(rng):
+    """The numba kernels' per-pixel projections (float32) against Duchi and the SVD."""
+    from algorithms.spectral import fastpdhg
+
+    radius = 0.7
+    for _ in range(50):
+        v = (rng.normal(size=15) * rng.uniform(0.05, 1.0)).astype(np.float32)
+        got = v.copy()
+        fastpdhg._project_l1(got, radius)
+        np.testing.assert_allclose(got, _duchi_reference(v.astype(np.float64), radius), atol=1e-5)
+        jac = rng.normal(size=(2, 15)).astype(np.float32)
+        gy, gx = jac[0].copy(), jac[1].copy()
+        fastpdhg._project_spectral(gy, gx, radius)
+        u, s, vt = np.linalg.svd(jac.astype(np.float64), full_matrices=False)
+        ref = (u * np.minimum(s, radius)) @ vt
+        np.testing.assert_allclose(np.stack([gy, gx]), ref, atol=1e-5)

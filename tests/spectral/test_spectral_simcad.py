@@ -164,3 +164,39 @@ def test_unknown_materials_are_rejected(tmp_path):
     )
     lib, _ = build_library(path=good)
     assert find_material("TATP sim", lib).threat
+
+
+def test_region_refit_recovers_lacs_a_biased_reconstruction_lost():
+    """Data-consistent refit: shrunken, streaky region values, exact data -> the true LACs."""
+    import torch
+
+    from algorithms.spectral.classify import refit_region_lacs, segment_regions
+    from algorithms.spectral.joint import make_spectral_operators
+    from algorithms.spectral.phantoms import Rod, SpectralPhantom
+
+    edges = np.linspace(33.2, 132.4, 4)
+    rods = (
+        Rod(find_material("Aluminum"), (10.0, 10.5), 5.0),
+        Rod(find_material("Water"), (22.0, 21.5), 4.5),
+    )
+    ph = SpectralPhantom(rods=rods, size=32, voxel_size=1.0, edges_kev=edges)
+    geometry = ph.geometry(9)
+    projector, _ = make_spectral_operators(geometry)
+    truth = ph.image(supersample=8)  # per mm, partial volume at the edges
+    data = ph.sinograms(geometry)
+    # a "regularised" image: contrast shrunk by 15 %, edges blurred
+    from scipy import ndimage
+
+    biased = np.stack([ndimage.gaussian_filter(0.85 * b, 0.8) for b in truth])
+    labels = segment_regions(biased * 10.0, 0.05, 5)
+    assert labels.max() == 2
+
+    def forward(x):
+        return projector.forward(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+
+    lac, sem = refit_region_lacs(biased, labels, forward, data)
+    for rod in rods:
+        want = rod.material.lac(edges) / 10.0  # per mm
+        got = lac[int(labels[int(rod.center[0]), int(rod.center[1])]) - 1]
+        np.testing.assert_allclose(got, want, rtol=0.03)
+    assert np.all(sem >= 0)

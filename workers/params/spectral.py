@@ -11,6 +11,8 @@ from workers.params.base import AlgorithmEntry, AlgorithmParams
 PIPELINE = "workers.pipelines.spectral:run"
 VERSION = "1.0.0"
 Regularizer = Literal["linf_vtv", "tnv", "tv", "sirt"]
+LacEstimator = Literal["refit", "mean"]
+Engine = Literal["auto", "fused", "generic"]
 
 # lambda per regulariser when none is given: the best mean-correlation weights of our benchmark
 # (benchmarks/bench_spectral.py, 7 projections, sigma = 0.05, line integrals of LACs per mm);
@@ -62,6 +64,15 @@ class _Reconstruction(AlgorithmParams):
     )
     erosion: Annotated[int, Field(ge=0, le=50)] = Field(
         2, description="pixels eroded from each region before averaging its LACs"
+    )
+    lac_estimator: LacEstimator = Field(
+        "refit",
+        description="region LACs: 'refit' (fitted to the sinograms on the region's shape) or "
+        "'mean' (mean of the eroded region in the reconstruction)",
+    )
+    engine: Engine = Field(
+        "auto",
+        description="PDHG implementation: 'fused' CPU kernels, the 'generic' engine, or 'auto'",
     )
     row: Annotated[int, Field(ge=0)] | None = Field(
         None, description="detector row of 3D spectral data (default: the middle one)"

@@ -12,9 +12,11 @@ import numpy as np
 from algorithms.geometry import Parallel3D
 from algorithms.io.datasets import Dataset, DatasetError, load_dataset
 from algorithms.io.outputs import write_convergence, write_json, write_segmentation, write_volume
+from algorithms.spectral.joint import make_spectral_operators
 from algorithms.spectral.library import build_library
 from algorithms.spectral.materials import bin_edges_from_centers, per_cm_factor
 from algorithms.spectral.screening import (
+    RefitInputs,
     classify_scan,
     measure_references,
     reconstruct_scan,
@@ -82,8 +84,29 @@ def _reconstruct(
         tol=params.tol,
         device=params.device,
         callback=ctx.callback(params.regularizer, _LOAD, _RECON, every=10),
+        engine=params.engine,
     )
     return images * per_cm_factor(geometry.units), result.convergence, time.perf_counter() - start
+
+
+def _refit_inputs(
+    params: SpectralCalibrateParams | SpectralParams,
+    sinograms: np.ndarray,
+    geometry: Any,
+    threshold: float = 0.05,
+    min_region_pixels: int = 20,
+) -> RefitInputs | None:
+    """What ``lac_estimator="refit"`` needs (the projector comes from the per-geometry cache)."""
+    if params.lac_estimator != "refit":
+        return None
+    projector, _ = make_spectral_operators(geometry, device=params.device)
+    return RefitInputs(
+        projector,
+        np.asarray(sinograms, dtype=np.float32),
+        per_cm_factor(geometry.units),
+        threshold,
+        min_region_pixels,
+    )
 
 
 def _write_common(
@@ -128,7 +151,9 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
     ctx.progress(stage="load", fraction=_LOAD)
     images, records, recon_s = _reconstruct(ctx, params, sinograms, geometry)
     refs = [r.model_dump() for r in params.references]
-    measured = measure_references(images, refs, params.erosion)
+    measured = measure_references(
+        images, refs, params.erosion, _refit_inputs(params, sinograms, geometry)
+    )
     energies = np.asarray(dataset.energies_kev, dtype=np.float64)
     calibration = calibrate(
         measured,
@@ -203,7 +228,19 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         labels = np.zeros(images.shape[1:], dtype=np.int32)
     else:
         regions, decision, labels = classify_scan(
-            images, calibration, library, rules, threshold=params.threshold, erosion=params.erosion
+            images,
+            calibration,
+            library,
+            rules,
+            threshold=params.threshold,
+            erosion=params.erosion,
+            refit=_refit_inputs(
+                params,
+                sinograms,
+                geometry,
+                params.threshold,
+                int(rules.get("min_region_pixels", 20)),
+            ),
         )
     per_unit = images / per_cm_factor(geometry.units)
     mean_image = per_unit.mean(axis=0)
