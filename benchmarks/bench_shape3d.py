@@ -149,12 +149,18 @@ def shape_options(quick: bool, optimizer: str, template: str, nested: bool = Fal
 
 
 def single_objects(
-    quick: bool, noises: list[float], size: int | None = None, objects: list[str] | None = None
+    quick: bool,
+    noises: list[float],
+    size: int | None = None,
+    objects: list[str] | None = None,
+    rows: list[dict[str, Any]] | None = None,
+    save: Any = None,
 ) -> list[dict[str, Any]]:
+    """One row per (object, noise); appended to ``rows`` and ``save()`` called after each."""
     n = size or (64 if quick else 192)
     geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
     pixel = 2.0 / n
-    rows = []
+    rows = [] if rows is None else rows
     for name, (make, tmpl) in SINGLE_OBJECTS.items():
         if objects and name not in objects:
             continue
@@ -188,6 +194,8 @@ def single_objects(
             row["ratio_residual_ours_tv"] = row["ours_residual"] / row["tv_residual"]
             rows.append(row)
             print(_fmt_single(row), flush=True)
+            if save is not None:
+                save()
     return rows
 
 
@@ -336,6 +344,11 @@ def main(argv: list[str] | None = None) -> int:
         "machine": platform.processor() or platform.machine(),
         "threads": args.threads,
     }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+
+    def save() -> None:  # after each row, so that a cut run keeps what it measured
+        args.out.write_text(json.dumps(results, indent=1, default=float))
+
     if "speed" not in args.skip:
         results["speed"] = speed(10 if args.quick else 30)
         s = results["speed"]
@@ -348,12 +361,12 @@ def main(argv: list[str] | None = None) -> int:
         )
     if "single" not in args.skip:
         noises = args.noise or ([0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4])
-        results["single"] = single_objects(args.quick, noises, args.size, args.objects)
         results["single_size"] = args.size or (64 if args.quick else 192)
+        results["single"] = []
+        single_objects(args.quick, noises, args.size, args.objects, results["single"], save)
     if "coreshell" not in args.skip:
         results["core_shell"] = core_shell_case(args.quick, tuple(args.tilts), args.stretch)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1, default=float))
+    save()
     print(f"wrote {args.out}")
     return 0
 

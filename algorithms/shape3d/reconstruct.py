@@ -74,6 +74,9 @@ class ShapeOptions:
     # held fixed after the last remesh.
     attenuation_estimate: AttenuationEstimate = "isotropic"
     isotropic_max_range_deg: float = 90.0  # "isotropic" acts only below this angular range
+    # With known attenuations (fit_attenuations=False, parallel beam): the template's radius from
+    # the projection mass, sum_pixels p * pixel area = sum_parts jump * volume (see _mass_radius).
+    radius_from_mass: bool = True
     max_candidates: int = 1_000_000
 
 
@@ -160,7 +163,10 @@ def reconstruct_shape(
             f"data shape {tuple(y.shape)} does not match the geometry {geometry.data_shape}"
         )
     projector = MeshProjector(geometry, device=dev, max_candidates=opt.max_candidates)
-    parts = initial_parts if initial_parts is not None else template(opt.template, opt.radius)
+    radius = opt.radius
+    if initial_parts is None and opt.radius_from_mass and not opt.fit_attenuations:
+        radius = _mass_radius(np.asarray(data), geometry, opt, scale) or opt.radius
+    parts = initial_parts if initial_parts is not None else template(opt.template, radius)
     n_labels = max(max(p.inside, p.outside) for p in parts) + 1
     y_norm = float(torch.linalg.vector_norm(y))
 
@@ -339,6 +345,29 @@ def reconstruct_shape(
         broken_pixels=broken,
         seconds=time.perf_counter() - start,
     )
+
+
+def _mass_radius(
+    data: np.ndarray, geometry: Parallel3D | Cone3D, opt: ShapeOptions, scale: float
+) -> float | None:
+    """Template radius whose parts carry the data's projection mass at the known attenuations.
+
+    For parallel beam every projection integrates to sum_parts (mu_in - mu_out) * volume; the
+    templates scale with the radius r, so r^3 = mass / sum_parts jump * volume(r = 1), with the
+    mass the median over angles (robust to a truncated view). Clipped to [0.05, 0.9]; None where
+    it does not apply (cone beam, no attenuations, no mass).
+    """
+    if not isinstance(geometry, Parallel3D) or opt.attenuations is None:
+        return None
+    row_sp, col_sp = geometry.det_spacing
+    mass = float(np.median(data.reshape(data.shape[0], -1).sum(axis=1))) * row_sp * col_sp
+    mu = np.concatenate([[0.0], np.asarray(opt.attenuations, dtype=np.float64)]) * scale
+    unit = sum(
+        (mu[p.inside] - mu[p.outside]) * p.volume for p in template(opt.template, 1.0)
+    )  # normalised units; the world mass is scale^2 times this at r = 1
+    if unit <= 0 or mass <= 0:
+        return None
+    return float(np.clip((mass / scale**2 / unit) ** (1.0 / 3.0), 0.05, 0.9))
 
 
 def _limited_tilt_beam(

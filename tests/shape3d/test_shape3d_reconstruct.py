@@ -242,3 +242,14 @@ def test_isotropic_attenuation_rule_keeps_the_mass_and_rounds_the_depth():
     ) * mesh_volume(xs[len(v) :], f)
     assert new_mass == pytest.approx(mass, rel=1e-9)
     assert [p["depth_scale"] for p in info["parts"]] == pytest.approx([2.0, 2.0], rel=0.02)
+
+
+def test_template_radius_from_the_projection_mass_at_known_attenuations():
+    from algorithms.shape3d.reconstruct import _mass_radius
+
+    geo = _geometry(24, np.linspace(-18, 18, 5))
+    v, f = icosphere(0.55, 4)
+    data = raycast_mesh(v, f, 2.0, geo, supersample=2)
+    opt = ShapeOptions(attenuations=(2.0,), fit_attenuations=False)
+    assert _mass_radius(data, geo, opt, 1.0) == pytest.approx(0.55, rel=0.02)
+    assert _mass_radius(data, geo, ShapeOptions(), 1.0) is None

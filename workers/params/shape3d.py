@@ -56,6 +56,11 @@ class Shape3DParams(AlgorithmParams):
         description="fit the attenuations jointly; false holds the given attenuations fixed "
         "(known materials: recommended at limited tilt)",
     )
+    radius_from_mass: bool = Field(
+        True,
+        description="with known attenuations (fit_attenuations=false, parallel beam) the template "
+        "radius follows from the projection mass instead of `radius`",
+    )
     attenuation_estimate: Literal["joint", "isotropic"] = Field(
         "isotropic",
         description="how fitted attenuations are estimated: jointly with the surfaces, or "

@@ -41,6 +41,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         estimate_attenuation=params.attenuations is None,
         fit_attenuations=params.fit_attenuations,
         attenuation_estimate=params.attenuation_estimate,
+        radius_from_mass=params.radius_from_mass,
     )
 
 
