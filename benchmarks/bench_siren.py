@@ -63,6 +63,13 @@ PAPER_TABLE2 = {32: (19.1, 0.827), 64: (21.2, 0.907), 128: (23.4, 0.953), 256: (
 PAPER_TABLE2[512] = (21.5, 0.930)
 PAPER_TABLE3 = {64: 0.031, 128: 0.065, 256: 0.110, 512: 0.293, 1024: 1.115}  # s/iter, GPU
 TV_GAIN = 1.6  # benchmarks/bench_recon.py noise rule, tuned there on Shepp-Logan
+TV_FACTORS = (
+    0.25,
+    0.5,
+    1.0,
+    2.0,
+    4.0,
+)  # TV's λ grid, multiples of the noise rule (oracle best kept)
 LAMBDA = 5e-4
 
 
@@ -86,7 +93,12 @@ def quality(image: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {"psnr": round(psnr(image, truth), 3), "ssim": round(ssim(image, truth), 4)}
 
 
-def run_baselines(geometry: Parallel2D, data: np.ndarray, truth: np.ndarray) -> list[dict]:
+def run_baselines(
+    geometry: Parallel2D,
+    data: np.ndarray,
+    truth: np.ndarray,
+    factors: tuple[float, ...] = TV_FACTORS,
+) -> list[dict]:
     op = make_projector(geometry)
     y = torch.as_tensor(data)
     rows = []
@@ -98,7 +110,7 @@ def run_baselines(geometry: Parallel2D, data: np.ndarray, truth: np.ndarray) -> 
     rms = float(np.sqrt(np.mean(data.astype(np.float64) ** 2)))
     rule = TV_GAIN * math.sqrt(geometry.num_angles) * 0.02 * rms
     best: dict[str, Any] | None = None
-    for factor in (0.5, 1.0, 2.0):
+    for factor in factors:
         start = time.perf_counter()
         image = tv(op, y, rule * factor, iterations=200).image.numpy()
         row = {"method": f"tv lam={rule * factor:.3g}", "seconds": time.perf_counter() - start}
@@ -107,7 +119,8 @@ def run_baselines(geometry: Parallel2D, data: np.ndarray, truth: np.ndarray) -> 
         if best is None or row["psnr"] > best["psnr"]:
             best = row
     assert best is not None
-    rows.append(best | {"method": "tv (best of 3 lambda) " + best["method"].split()[-1]})
+    label = f"tv (best of {len(factors)} lambda) "
+    rows.append(best | {"method": label + best["method"].split()[-1]})
     return rows
 
 
@@ -232,16 +245,25 @@ def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
             table[key].pop(f"partial {label}", None)
             rows.append(row)
             save(results)
-        if args.skip_baselines or len(rows) < 4:
+        sirens = [r for r in rows if r["method"].startswith("siren")]
+        if args.skip_baselines or not sirens:
             continue
         tv_psnr = rows[1]["psnr"]
         sirt_seconds = rows[0]["seconds"]
         for row in rows:
             row["time_ratio_to_sirt"] = round(row["seconds"] / sirt_seconds, 2)
+        with_lam = [r for r in sirens if r["settings"]["lam"] > 0]
+        without = [r for r in sirens if r["settings"]["lam"] == 0]
+        best = max(with_lam or sirens, key=lambda r: r["psnr"])
         table[key]["target"] = {
             "tv_psnr_plus_1db": tv_psnr + 1.0,
-            "reached_at": time_to_target(rows[2], tv_psnr),
-            "siren_lam_ahead_of_lam0": rows[2]["psnr"] > rows[-1]["psnr"],
+            "best_siren": best["method"],
+            "reached_at": time_to_target(best, tv_psnr),
+            "siren_lam_ahead_of_lam0": (
+                best["psnr"] > without[0]["psnr"] and best["ssim"] > without[0]["ssim"]
+                if without and with_lam
+                else None
+            ),
         }
         save(results)
         print_table(
@@ -346,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--size", type=int, default=None)
     parser.add_argument("--iterations", type=int, default=None, help="override the fast preset")
     parser.add_argument("--eager", action="store_true", help="no torch.compile in Table 1")
-    parser.add_argument("--lambdas", nargs="+", type=float, default=[1e-4, LAMBDA, 0.0])
+    parser.add_argument("--lambdas", nargs="*", type=float, default=[1e-4, LAMBDA, 0.0])
     parser.add_argument("--skip-baselines", action="store_true", help="SIREN rows only")
     parser.add_argument("--ablation-size", type=int, default=None)
     parser.add_argument("--ablation-iterations", type=int, default=None)

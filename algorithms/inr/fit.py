@@ -25,6 +25,9 @@ class FitSettings:
     """Optimisation settings; the defaults are paper C §3.1 (the ``paper`` preset).
 
     ``lam`` is λ of eq. 6 (data and lengths in the normalised units of ``ImplicitVolume``).
+    R_i sums N - 1 terms of δ^(-1/2) √|Δf| = √|f'| on smooth stretches, so its weight grows
+    about in proportion to N: keep ``lam * samples`` fixed when changing N (measured at 256²,
+    docs/siren.md).
     ``stratified`` jitters each sample inside its interval (an unbiased integral estimate);
     ``lr_schedule="cosine"`` decays the learning rate to ``lr_final_fraction`` of its start.
     ``compile`` runs the loss through ``torch.compile`` (fuses the sine layers; falls back to eager
@@ -60,6 +63,8 @@ class FitSettings:
 # The CPU preset (measured in benchmarks/bench_siren.py, docs/siren.md): fewer stratified samples,
 # a 10x larger learning rate with cosine decay and larger batches cut the network evaluations;
 # λ = 1e-4 beat 5e-4 and 0 in PSNR on the 512² fine-structure phantom (the paper's Fig. 4 agrees).
+# Measured alternatives that did not beat it at 256² (docs/siren.md): N = 128 with B = 384 (equal
+# points per step, λ scaled by 48/128), N = 24 with B = 2048, lr 3e-3 (diverges), ω = 45 or 60.
 PRESETS: dict[str, FitSettings] = {
     "paper": FitSettings(),
     "fast": FitSettings(

@@ -27,7 +27,9 @@ class SirenParams(AlgorithmParams):
     )
     iterations: Annotated[int, Field(ge=1, le=200_000)] | None = None
     lam: Annotated[float, Field(ge=0.0, le=10.0)] | None = Field(
-        None, alias="lambda", description="weight of the ray regulariser (eq. 6)"
+        None,
+        alias="lambda",
+        description="weight of the ray regulariser (eq. 6); keep lambda*samples fixed across N",
     )
     batch_size: Annotated[int, Field(ge=1, le=262_144)] | None = Field(
         None, description="rays per iteration"
