@@ -39,6 +39,7 @@ PAPER_TABLE_I = {  # eta: (SART psnr, TVR-DART psnr, DALM psnr, SART ssim, TVR-D
 }
 TV_RELATIVE = 0.01  # TV weight relative to mean |A^T y| (the classic pipeline's default)
 SART_SWEEPS = 5
+INIT = ["auto"]  # DALM's init (--init)
 TV_ITERATIONS = 100
 
 
@@ -112,7 +113,7 @@ def table_i(n: int, phantoms: list[str], etas: list[float]) -> list[dict]:
             truth = sim.volume
             base = run_baselines(geometry, sim.data, materials)
             t0 = time.perf_counter()
-            res = dalm(sim.data, geometry, DALMParams(materials=materials))
+            res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
             t_dalm = time.perf_counter() - t0
             row: dict[str, Any] = {"phantom": name, "eta": eta, "materials": materials}
             images = {k: v[0] for k, v in base.items()}
@@ -150,7 +151,7 @@ def limited_angle(n: int, name: str, ranges: list[float]) -> list[dict]:
         assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
-        res = dalm(sim.data, geometry, DALMParams(materials=materials))
+        res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
         seg = {"SART": segment(base["SART"][0], materials), "TV": segment(base["TV"][0], materials)}
         seg["DALM"] = res.alm.rasterize((n, n))
         row: dict[str, Any] = {"phantom": name, "range_deg": [-half, half]}
@@ -175,7 +176,7 @@ def fan_beam(n: int, phantoms: list[str], eta: float) -> list[dict]:
         assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
-        res = dalm(sim.data, geometry, DALMParams(materials=materials))
+        res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
         images = {k: v[0] for k, v in base.items()}
         images["DALM"] = res.alm.image((n, n))
         row: dict[str, Any] = {"phantom": name, "eta": eta}
@@ -274,12 +275,14 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=RESULTS, help="result file")
     parser.add_argument("--size", type=int, default=None, help="grid size (default 256, quick 128)")
     parser.add_argument("--etas", default=None, help="comma-separated noise levels")
+    parser.add_argument("--init", default="auto", help="DALM init (auto, tv_image, tv, fbp)")
     parser.add_argument("--merge", nargs="+", type=Path, help="merge these result files into --out")
     args = parser.parse_args()
     if args.merge:
         merge(args.merge, args.out)
         return
     torch.set_num_threads(2)
+    INIT[0] = args.init
     if args.quick:
         n, phantoms, etas = 128, ["two_materials", "three_materials"], [0.0, 0.03]
         ranges, fan_names = [60.0], ["two_materials"]
@@ -311,6 +314,7 @@ def main() -> None:
                 "size": n,
                 "angles": 30,
                 "quick": args.quick,
+                "init": args.init,
                 "table_i": rows,
                 "summary": summary,
                 "limited_angle": limited,
