@@ -39,6 +39,7 @@ class DALMParams:
     patience: int = 5  # consecutive iterations under tol before stopping
     circle_radius: float = 0.5
     relabel_every: int = 10
+    wedge_lambda: bool = True  # lambda * (gap / 30 deg)^2 when the largest angle gap exceeds 30 deg
     background_fixed: bool = True
     max_step: float = 1.0  # in units of l1: no vertex is sent further than this per iteration
 
@@ -251,9 +252,13 @@ def dalm(
     timings = {"initialisation": 0.0, "projection_and_estimates": 0.0, "deformation": 0.0}
     t0 = time.perf_counter()
     nu = None
+    gap = largest_angle_gap(geometry)
     init = params.init
     if init == "auto":
-        init = "tv_image" if largest_angle_gap(geometry) <= AUTO_GAP else "tv"
+        init = "tv_image" if gap <= AUTO_GAP else "tv"
+    # a missing wedge wider than AUTO_GAP: the length prior has to fill in the interfaces no ray
+    # grazes, so its weight grows with the square of the wedge
+    lam = params.lam * (max(gap, AUTO_GAP) / AUTO_GAP) ** 2 if params.wedge_lambda else params.lam
     if init == "circle":
         alm = circle_alm(shape, params.l0, params.circle_radius)
         if params.materials > 2:
@@ -305,12 +310,12 @@ def dalm(
                 alm.vertices[edges[inner, 1]] - alm.vertices[edges[inner, 0]], axis=1
             ).sum()
         )
-        energy = 0.5 * float(np.sum(residual**2)) * scale + params.lam * length
+        energy = 0.5 * float(np.sum(residual**2)) * scale + lam * length
         rose = energy > previous_energy * (1.0 + 1e-4)
         step = max(step * 0.5, 1.0 / 16) if rose else min(1.0, step * 1.1)
         previous_energy = energy
         verts, disp, magnitude = interface_forces(
-            alm, r_sum, params.tau * step, params.lam, 1.0 / n_angles, (edges, left, right)
+            alm, r_sum, params.tau * step, lam, 1.0 / n_angles, (edges, left, right)
         )
         keep = ~topo.boundary[verts]
         verts, disp = verts[keep], disp[keep]
@@ -337,7 +342,7 @@ def dalm(
         t2 = time.perf_counter()
         relabelled = 0
         if params.relabel_every and it % params.relabel_every == 0:
-            relabelled = relabel_triangles(alm, residual, det, params.lam, scale)
+            relabelled = relabel_triangles(alm, residual, det, lam, scale)
         record["relabelled"] = relabelled
         dsc.deform(alm, verts, disp, dsc_params, resize_mesh=it % dsc_params.resize_every == 0)
         timings["deformation"] += time.perf_counter() - t2

@@ -48,6 +48,7 @@ def test_dalm_is_in_the_catalogue_with_paper_defaults():
         0.2,
     )
     assert params.iterations == 500 and params.init == "auto" and params.lam == 0.3
+    assert params.wedge_lambda is True
     assert DALMParams.model_validate({"lambda": 0.5}).lam == 0.5
     with pytest.raises(ValueError):
         DALMParams.model_validate({"materials": 1})

@@ -36,6 +36,9 @@ class DALMParams(AlgorithmParams):
     relabel_every: Annotated[
         int, Field(ge=0, le=1000, description="label moves every n (0 = off)")
     ] = 10
+    wedge_lambda: bool = Field(
+        True, description="limited angle: lambda * (largest angle gap / 30 deg)^2 above 30 deg"
+    )
 
 
 ENTRIES = [

@@ -34,6 +34,7 @@ def solver_params(params: DALMParams) -> SolverParams:
         tol=params.tol,
         circle_radius=params.circle_radius,
         relabel_every=params.relabel_every,
+        wedge_lambda=params.wedge_lambda,
     )
 
 
