@@ -102,7 +102,9 @@ def quality(size: int, projections: list[int], cap: int | None, sigma: float) ->
             sweep = []
             for lam in lams:
                 it = _iters(method, n_proj, cap)
-                res, secs, (op, grad, p) = _recon(ph, n_proj, method, lam, it, sigma, seed=n_proj)
+                res, secs, (op, grad, p) = _recon(
+                    ph, n_proj, method, lam, it, sigma, seed=n_proj, tol=TOL
+                )
                 cc = float(correlation_per_bin(res.image, truth).mean())
                 r_norm, reg = objective_terms(op, grad, res.image, p, method)
                 sweep.append(
@@ -148,7 +150,15 @@ def noisy_bins(
     for method in [m for m in ["tv", "tnv", "linf_vtv"] if m in METHODS_RUN]:
         it = _iters(method, n_proj, cap)
         res, _, _ = _recon(
-            ph, n_proj, method, lam[method], it, 0.05, seed=7, bin_sigma={b: sigma_bad for b in bad}
+            ph,
+            n_proj,
+            method,
+            lam[method],
+            it,
+            0.05,
+            seed=7,
+            bin_sigma={b: sigma_bad for b in bad},
+            tol=TOL,
         )
         cc = correlation_per_bin(res.image, truth)
         out[method] = {
@@ -300,6 +310,11 @@ def speed(
         "tol": tol,
         "threads": torch.get_num_threads(),
     }
+    from algorithms.spectral import fastpdhg
+
+    # cold = the first bag of a process: system matrix built, kernels loaded from numba's cache
+    # (only when no other section ran before in this process; recorded as jit_loaded_before)
+    out["jit_loaded_before"] = bool(fastpdhg.primal.signatures)
     clear_matrix_cache()
     cold = _end_to_end(ph, data, cal, "linf_vtv", lam["linf_vtv"], tol)
     warm = [_end_to_end(ph, data, cal, "linf_vtv", lam["linf_vtv"], tol) for _ in range(repeats)]
@@ -394,7 +409,7 @@ def main(argv: list[str] | None = None) -> int:
         "--estimator", choices=["refit", "mean"], default="refit", help="region LAC estimator"
     )
     parser.add_argument(
-        "--tol", type=float, default=0.0, help="PDHG tolerance (quality/classification)"
+        "--tol", type=float, default=0.0, help="PDHG tolerance (quality/noisy/classification)"
     )
     parser.add_argument("--out", type=Path, default=RESULTS, help="results JSON path")
     parser.add_argument(

@@ -29,7 +29,7 @@ def reconstruct_scan(
     method: str = "linf_vtv",
     lam: float = 30.0,
     iterations: int | None = None,
-    tol: float = 1e-4,
+    tol: float = 2e-3,
     device: str = "cpu",
     callback: Callback | None = None,
     engine: str = "auto",

@@ -60,7 +60,7 @@ class _Reconstruction(AlgorithmParams):
         None, description="default: paper D Table 1 for the method and number of projections"
     )
     tol: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
-        1e-4, description="stop when both relative PDHG residuals fall below this"
+        2e-3, description="stop when both relative PDHG residuals fall below this"
     )
     erosion: Annotated[int, Field(ge=0, le=50)] = Field(
         2, description="pixels eroded from each region before averaging its LACs"
