@@ -9,6 +9,7 @@ import pytest
 from algorithms.geometry import Parallel2D, VolumeGrid
 from algorithms.geometry_schema import geometry_to_json
 from algorithms.io.exchange import write_data_exchange
+from algorithms.metrics import dice
 from algorithms.phantoms.materials import five_disks
 from algorithms.simulate import simulate_dataset
 from workers.catalog import catalog, get_entry
@@ -110,3 +111,13 @@ def test_pipeline_and_cli_write_the_same_outputs(dataset, tmp_path):
     assert code == 0
     labels_cli = _check_outputs(tmp_path / "cli", sim)
     np.testing.assert_array_equal(labels_job, labels_cli)
+
+
+def test_pipeline_default_init(dataset, tmp_path):
+    """The default init=auto (pixel TV on this full scan) through the job pipeline, mm units."""
+    path, sim = dataset
+    ctx = JobContext(dataset_path=path, outdir=tmp_path / "auto", progress=lambda **kw: None)
+    summary = run(ctx, DALMParams(iterations=60))
+    assert summary["iterations"] >= 1
+    labels = _check_outputs(tmp_path / "auto", sim)
+    assert dice(labels, sim.labels, 1) > 0.9
