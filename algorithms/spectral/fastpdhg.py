@@ -215,12 +215,15 @@ def dual_reg(ubar, u, y, sig, radius, method, stats):  # noqa: ANN001, ANN201
                 gu_y = gy - gy_d[b]
                 gu_x = gx - gx_d[b]
                 d2 += gu_y * gu_y + gu_x * gu_x
-                my = max(my, abs(gu_y))
-                mx = max(mx, abs(gu_x))
-                sy += gu_y * gu_y
-                sx += gu_x * gu_x
-                sxy += gu_y * gu_x
-                tv += math.sqrt(gu_y * gu_y + gu_x * gu_x)
+                if method == 0:
+                    my = max(my, abs(gu_y))
+                    mx = max(mx, abs(gu_x))
+                elif method == 1:
+                    sy += gu_y * gu_y
+                    sx += gu_x * gu_x
+                    sxy += gu_y * gu_x
+                else:
+                    tv += math.sqrt(gu_y * gu_y + gu_x * gu_x)
             if method == 0:
                 d3 += my + mx
             elif method == 1:
@@ -253,6 +256,33 @@ def dual_reg(ubar, u, y, sig, radius, method, stats):  # noqa: ANN001, ANN201
 
 
 @numba.njit(cache=True, parallel=True, fastmath=True)
+def dual_reg_step(ubar, y, sig, radius, method):  # noqa: ANN001, ANN201
+    """``dual_reg`` without the residual and objective sums (the iterations between checks)."""
+    ny, nx, bins = ubar.shape
+    s32 = np.float32(sig)
+    for i in numba.prange(ny):
+        vy = np.empty(bins, dtype=np.float32)
+        vx = np.empty(bins, dtype=np.float32)
+        for j in range(nx):
+            for b in range(bins):
+                ub = ubar[i, j, b]
+                gy = ubar[i + 1, j, b] - ub if i < ny - 1 else np.float32(0.0)
+                gx = ubar[i, j + 1, b] - ub if j < nx - 1 else np.float32(0.0)
+                vy[b] = y[0, i, j, b] + s32 * gy
+                vx[b] = y[1, i, j, b] + s32 * gx
+            if method == 0:
+                _project_l1(vy, radius)
+                _project_l1(vx, radius)
+            elif method == 1:
+                _project_spectral(vy, vx, radius)
+            else:
+                _project_tv(vy, vx, radius)
+            for b in range(bins):
+                y[0, i, j, b] = vy[b]
+                y[1, i, j, b] = vx[b]
+
+
+@numba.njit(cache=True, parallel=True, fastmath=True)
 def primal(t_indptr, t_indices, t_data, q, y, u, ubar, tau, nonneg, stats):  # noqa: ANN001, ANN201
     """u+ = max(0, u - tau_j (A^T q + D^T y)), ubar = 2 u+ - u (tau (ny, nx) per pixel).
 
@@ -268,7 +298,7 @@ def primal(t_indptr, t_indices, t_data, q, y, u, ubar, tau, nonneg, stats):  # n
         for j in range(nx):
             pix = i * nx + j
             for b in range(bins):
-                acc[b] = 0.0
+                acc[b] = np.float32(0.0)
             for e in range(t_indptr[pix], t_indptr[pix + 1]):
                 w = t_data[e]
                 r = t_indices[e]
@@ -280,10 +310,12 @@ def primal(t_indptr, t_indices, t_data, q, y, u, ubar, tau, nonneg, stats):  # n
             c1 = np.float32(0.0)
             c2 = np.float32(0.0)
             # D^T y = -(y_y[i] - y_y[i-1]) - (y_x[j] - y_x[j-1]), with the zero last slots
-            wy0 = 1.0 if i < ny - 1 else 0.0
-            wy1 = 1.0 if i > 0 else 0.0
-            wx0 = 1.0 if j < nx - 1 else 0.0
-            wx1 = 1.0 if j > 0 else 0.0
+            wy0 = np.float32(1.0 if i < ny - 1 else 0.0)
+            wy1 = np.float32(1.0 if i > 0 else 0.0)
+            wx0 = np.float32(1.0 if j < nx - 1 else 0.0)
+            wx1 = np.float32(1.0 if j > 0 else 0.0)
+            two = np.float32(2.0)
+            zero = np.float32(0.0)
             im = max(i - 1, 0)
             jm = max(j - 1, 0)
             for b in range(bins):
@@ -297,13 +329,13 @@ def primal(t_indptr, t_indices, t_data, q, y, u, ubar, tau, nonneg, stats):  # n
                 old = u[i, j, b]
                 new = old - t * g
                 if nonneg:
-                    new = max(new, np.float32(0.0))
+                    new = max(new, zero)
                 ch = old - new
                 c0 += ch * ch
                 c1 += new * new
                 c2 += g * g
                 u[i, j, b] = new
-                ubar[i, j, b] = 2.0 * new - old
+                ubar[i, j, b] = two * new - old
             p0 += c0 * inv_t * inv_t
             p1 += c1 * inv_t * inv_t
             p2 += c2
@@ -404,6 +436,7 @@ def pdhg_spectral(
     norm_a: float | None = None,
     x0: np.ndarray | None = None,
     duals: tuple[np.ndarray, np.ndarray] | None = None,
+    check_every: int = 5,
     callback=None,  # noqa: ANN001
 ) -> tuple[np.ndarray, list[dict[str, float]], tuple[np.ndarray, np.ndarray]]:
     """PDHG for min_{u>=0} lam/2 ||Au - p||^2 + R(Du); p (rays, bins) -> u (ny, nx, bins).
@@ -413,7 +446,9 @@ def pdhg_spectral(
     diagonal preconditioning with alpha = 1: sigma_i = 1/sum_j |K_ij| per ray and per gradient
     row (= 1/2), tau_j = 1/sum_i |K_ij| per pixel (= 1/(column sum of A + 4)); no norm needed.
     ``callback(iteration, record) -> bool`` may stop the loop. Stops when both relative
-    residuals fall below ``tol`` (tol <= 0: never).
+    residuals fall below ``tol`` (tol <= 0: never); they and the objective are summed on the
+    first two iterations, every ``check_every``-th and the last (the regulariser block's sums cost
+    about a third of its pass), and records in between repeat the last values.
     """
     bins = p.shape[1]
     ny, nx = op.shape
@@ -459,24 +494,32 @@ def pdhg_spectral(
     a_ptr, a_idx, a_val = op.a
     t_ptr, t_idx, t_val = op.at
     alpha = 0.5
+    last: dict[str, float] = {}
+    p_res = d_res = math.inf
     for it in range(1, iterations + 1):
         stats[:] = 0.0
         dual_data(
             a_ptr, a_idx, a_val, ubar.reshape(-1, bins), p32, q, au, sig_a, float(lam), stats[0:4]
         )
-        dual_reg(ubar, u, y, float(sig_d), 1.0, code, stats[4:8])
+        measure = it <= 2 or it % check_every == 0 or it == iterations or adaptive
+        if measure:
+            dual_reg(ubar, u, y, float(sig_d), 1.0, code, stats[4:8])
+        else:
+            dual_reg_step(ubar, y, float(sig_d), 1.0, code)
         primal(t_ptr, t_idx, t_val, q, y, u, ubar, tau, nonneg, stats[8:11])
-        d_res = math.sqrt(stats[0] + stats[4]) / max(
-            math.sqrt(stats[1] + stats[5]) + math.sqrt(stats[2] + stats[6]), 1e-30
-        )
-        p_res = math.sqrt(stats[8]) / max(math.sqrt(stats[9]) + math.sqrt(stats[10]), 1e-30)
-        record = {
-            "iteration": it,
-            "objective": 0.5 * lam * stats[3] + stats[7],
-            "residual": max(p_res, d_res),
-            "primal_residual": p_res,
-            "dual_residual": d_res,
-        }
+        if measure:
+            d_res = math.sqrt(stats[0] + stats[4]) / max(
+                math.sqrt(stats[1] + stats[5]) + math.sqrt(stats[2] + stats[6]), 1e-30
+            )
+            p_res = math.sqrt(stats[8]) / max(math.sqrt(stats[9]) + math.sqrt(stats[10]), 1e-30)
+            last = {
+                "objective": 0.5 * lam * stats[3] + stats[7],
+                "residual": max(p_res, d_res),
+                "primal_residual": p_res,
+                "dual_residual": d_res,
+            }
+        # between checks the record repeats the last measured values (marked measured: 0)
+        record = {"iteration": it, **last, "measured": 1.0 if measure else 0.0}
         records.append(record)
         if adaptive:  # Goldstein, Li & Yuan (2015): balance the residuals at fixed tau * sigma
             p_abs, d_abs = math.sqrt(stats[8]), math.sqrt(stats[0] + stats[4])
@@ -492,6 +535,6 @@ def pdhg_spectral(
                 sig_d = sig_d / factor
         if callback is not None and callback(it, record, u):
             break
-        if tol > 0 and p_res < tol and d_res < tol:
+        if measure and tol > 0 and p_res < tol and d_res < tol:
             break
     return u, records, (q, y)
