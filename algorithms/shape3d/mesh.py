@@ -126,17 +126,29 @@ def remesh(
     """Isotropic remesh to about ``target_faces`` faces by ACVD clustering (pyacvd, MIT).
 
     Returns (vertices, faces, ok). The result is repaired (normals made consistent and outward)
-    and checked to be a closed manifold with positive volume; when it is not, the input is
-    returned unchanged with ``ok`` False (the caller records it).
+    and checked to be a closed manifold with positive volume. ACVD can leave a non-manifold
+    cluster on a strongly deformed surface, so a failed result is retried with slightly different
+    cluster counts (a different clustering); when every try fails, the input is returned
+    unchanged with ``ok`` False (the caller records it).
     """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    for factor in (1.0, 0.96, 1.04, 0.92):
+        result = _acvd(v, f, max(12, int(int(target_faces) * factor) // 2 + 2))
+        if result is not None:
+            return result[0], result[1], True
+    return v, f, False
+
+
+def _acvd(
+    v: np.ndarray, f: np.ndarray, target_vertices: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One ACVD clustering to ``target_vertices``; None unless a closed, positive-volume mesh."""
     import warnings
 
     import pyacvd
     import pyvista as pv
 
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    target_vertices = max(12, int(target_faces) // 2 + 2)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # pyacvd uses deprecated pyvista accessors
@@ -152,11 +164,11 @@ def remesh(
             tm = trimesh.Trimesh(nv, nf, process=True)
             trimesh.repair.fix_normals(tm)
             nv, nf = np.asarray(tm.vertices, np.float64), np.asarray(tm.faces, np.int64)
-    except Exception:  # noqa: BLE001 - any remesher failure falls back to the input mesh
-        return v, f, False
+    except Exception:  # noqa: BLE001 - any remesher failure counts as a failed try
+        return None
     if not is_closed_manifold(nf) or mesh_volume(nv, nf) <= 0:
-        return v, f, False
-    return nv, nf, True
+        return None
+    return nv, nf
 
 
 def to_trimesh(part: MeshPart) -> trimesh.Trimesh:

@@ -148,7 +148,7 @@ def reconstruct_shape(
     Update rule: Adam on vertex positions (or on u = (I + lambda L) x with ``optimizer=
     "largesteps"``) and on the attenuations, learning rate halved at ``lr_halve_at``; remeshing
     (ACVD, isotropic) at ``remesh_at``, the first to ``target_faces``, later ones at the current
-    resolution (repair); the vertex optimiser's state is reset at each remesh (vertices are new),
+    resolution (repair; back to ``target_faces`` if the first did not take); the vertex optimiser's state is reset at each remesh (vertices are new),
     the attenuations' state is kept. ``initial_parts`` (normalised coordinates) overrides the
     template. The callback gets ``residual`` (relative data misfit), ``objective``, ``broken``.
     """
@@ -484,7 +484,9 @@ def _remesh_parts(
     out: list[MeshPart] = []
     info: dict = {"event": "remesh", "iteration": iteration, "parts": []}
     for p, area in zip(current, areas, strict=True):
-        target = max(320, int(round(opt.target_faces * area / total))) if first else len(p.faces)
+        share = max(320, int(round(opt.target_faces * area / total)))
+        # later remeshes keep the resolution (repair), unless the first one did not take
+        target = share if first or len(p.faces) < share // 2 else len(p.faces)
         nv, nf, ok = remesh(p.vertices, p.faces, target)
         out.append(replace(p, vertices=nv, faces=nf))
         info["parts"].append({"faces_before": len(p.faces), "faces_after": len(nf), "ok": ok})

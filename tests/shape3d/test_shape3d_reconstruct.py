@@ -74,6 +74,18 @@ def test_remesh_keeps_a_closed_mesh_and_its_volume():
     assert mesh_volume(nv, nf) == pytest.approx(mesh_volume(v, f), rel=0.03)
 
 
+def test_a_later_remesh_restores_the_resolution_a_failed_first_one_missed():
+    from algorithms.shape3d.reconstruct import _remesh_parts
+
+    v, f = icosphere(0.4, subdivisions=3)  # 1280 faces, as if the first remesh had not taken
+    parts = [MeshPart(v, f, inside=1)]
+    opt = ShapeOptions(target_faces=4000)
+    later, info = _remesh_parts(parts, v, 120, opt, first=False)
+    assert info["parts"][0]["ok"] and abs(len(later[0].faces) - 4000) < 100
+    kept, _ = _remesh_parts(later, later[0].vertices, 180, opt, first=False)
+    assert abs(len(kept[0].faces) - len(later[0].faces)) < 100  # a repair keeps the resolution
+
+
 def test_sphere_template_fits_an_ellipsoid_and_its_attenuation():
     geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
     v, f = icosphere(1.0, 4)
