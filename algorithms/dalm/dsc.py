@@ -272,6 +272,24 @@ def _flip_kernel(vertices, triangles, labels, neighbours, valence, boundary, qua
 
 
 @numba.njit(cache=True)
+def _vertex_ring(triangles, star_ptr, star_idx, v, out):  # noqa: ANN001, ANN201
+    """The distinct neighbours of vertex ``v`` written into ``out``; returns their count."""
+    n = 0
+    for p in range(star_ptr[v], star_ptr[v + 1]):
+        for k in range(3):
+            w = triangles[star_idx[p], k]
+            if w != v:
+                dup = False
+                for r in range(n):
+                    if out[r] == w:
+                        dup = True
+                if not dup and n < out.shape[0]:
+                    out[n] = w
+                    n += 1
+    return n
+
+
+@numba.njit(cache=True)
 def _collapse_kernel(
     vertices, triangles, star_ptr, star_idx, boundary, interface, junction, cand_t, cand_j, max_len
 ):  # noqa: ANN001
@@ -306,30 +324,8 @@ def _collapse_kernel(
         if not ok:
             continue
         # link condition: common neighbours of a and b are exactly the apexes of the shared faces
-        na = 0
-        for p in range(star_ptr[a], star_ptr[a + 1]):
-            for k in range(3):
-                w = triangles[star_idx[p], k]
-                if w != a:
-                    dup = False
-                    for r in range(na):
-                        if nb_a[r] == w:
-                            dup = True
-                    if not dup and na < 256:
-                        nb_a[na] = w
-                        na += 1
-        nb = 0
-        for p in range(star_ptr[b], star_ptr[b + 1]):
-            for k in range(3):
-                w = triangles[star_idx[p], k]
-                if w != b:
-                    dup = False
-                    for r in range(nb):
-                        if nb_b[r] == w:
-                            dup = True
-                    if not dup and nb < 256:
-                        nb_b[nb] = w
-                        nb += 1
+        na = _vertex_ring(triangles, star_ptr, star_idx, a, nb_a)
+        nb = _vertex_ring(triangles, star_ptr, star_idx, b, nb_b)
         common = 0
         for r in range(na):
             if nb_a[r] == b:
