@@ -44,7 +44,13 @@ from algorithms.geometry import Parallel3D, VolumeGrid
 from algorithms.operators.projector import make_projector
 from algorithms.recon import sirt, tv
 from algorithms.shape3d.mesh import MeshPart
-from algorithms.shape3d.phantoms import CORE_SHELL_ATTENUATIONS, SINGLE_OBJECTS, blob_a, core_shell
+from algorithms.shape3d.phantoms import (
+    CORE_SHELL_ATTENUATIONS,
+    SINGLE_OBJECTS,
+    blob_a,
+    core_shell,
+    normalised_parallel3d,
+)
 from algorithms.shape3d.raycast import raycast_mesh
 from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape
 
@@ -54,14 +60,7 @@ TV_ITERATIONS = 200
 
 
 def geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
-    return Parallel3D(
-        angles=tuple(np.deg2rad(angles_deg)),
-        volume=VolumeGrid(shape=(n, n, n), voxel_size=(2.0 / n,) * 3),
-        det_rows=n,
-        det_cols=n,
-        det_spacing=(2.0 / n, 2.0 / n),
-        units="px",
-    )
+    return normalised_parallel3d(n, angles_deg, units="px")
 
 
 def noisy(clean: np.ndarray, eta: float, seed: int) -> np.ndarray:

@@ -328,31 +328,28 @@ def speed(
     )
     projector, gradient = make_spectral_operators(geometry)
     p = torch.from_numpy(data)
+
+    def timed(method: str, iterations: int, stop_tol: float, **kw: Any) -> tuple[Any, float]:
+        t0 = time.perf_counter()
+        res = reconstruct_bins(
+            projector,
+            gradient,
+            p,
+            method=method,
+            lam=lam.get(method, 1.0),
+            iterations=iterations,
+            tol=stop_tol,
+            **kw,
+        )
+        return res, time.perf_counter() - t0
+
     for method in ["sirt", "tnv", "linf_vtv"]:
         row: dict[str, Any] = {}
-        per_it = 20
-        t0 = time.perf_counter()
-        res = reconstruct_bins(
-            projector,
-            gradient,
-            p,
-            method=method,
-            lam=lam.get(method, 1.0),
-            iterations=per_it,
-            tol=0.0,
+        res, seconds = timed(method, 20, 0.0)
+        row["per_iteration_s"] = seconds / res.iterations
+        res, row["conv_seconds"] = timed(
+            method, _iters(method, n_proj, None) if method == "sirt" else 2000, tol
         )
-        row["per_iteration_s"] = (time.perf_counter() - t0) / res.iterations
-        t0 = time.perf_counter()
-        res = reconstruct_bins(
-            projector,
-            gradient,
-            p,
-            method=method,
-            lam=lam.get(method, 1.0),
-            iterations=_iters(method, n_proj, None) if method == "sirt" else 2000,
-            tol=tol,
-        )
-        row["conv_seconds"] = time.perf_counter() - t0
         row["conv_iterations"] = res.iterations
         row["conv_cc"] = float(correlation_per_bin(res.image, ph.image()).mean())
         out[method] = row
@@ -361,18 +358,8 @@ def speed(
             f"{row['conv_iterations']} iterations, {row['conv_seconds']:.2f} s, r = {row['conv_cc']:.4f}",
             flush=True,
         )
-    t0 = time.perf_counter()
-    res = reconstruct_bins(
-        projector,
-        gradient,
-        p,
-        method="linf_vtv",
-        lam=lam["linf_vtv"],
-        iterations=5,
-        tol=0.0,
-        engine="generic",
-    )
-    out["generic_linf_vtv_per_iteration_s"] = (time.perf_counter() - t0) / res.iterations
+    res, seconds = timed("linf_vtv", 5, 0.0, engine="generic")
+    out["generic_linf_vtv_per_iteration_s"] = seconds / res.iterations
     out["linf_vtv_vs_tnv_per_iteration"] = (
         out["linf_vtv"]["per_iteration_s"] / out["tnv"]["per_iteration_s"]
     )

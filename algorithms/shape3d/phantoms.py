@@ -12,11 +12,24 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from algorithms.geometry import Parallel3D, VolumeGrid
 from algorithms.shape3d.mesh import MeshPart, icosphere, mesh_volume
 
 _TILT = Rotation.from_euler(
     "xyz", [0.37, -0.52, 0.81]
 ).as_matrix()  # generic pose: no grid alignment
+
+
+def normalised_parallel3d(n: int, angles_deg: np.ndarray, units: str = "px") -> Parallel3D:
+    """Parallel beam over the normalised domain: an n³ volume and an n × n detector on (-1, 1)."""
+    return Parallel3D(
+        angles=tuple(np.deg2rad(angles_deg)),
+        volume=VolumeGrid(shape=(n, n, n), voxel_size=(2.0 / n,) * 3),
+        det_rows=n,
+        det_cols=n,
+        det_spacing=(2.0 / n, 2.0 / n),
+        units=units,
+    )
 
 
 def _radial(fn, subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001

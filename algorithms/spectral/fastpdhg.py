@@ -109,6 +109,14 @@ def _project_tv(vy: np.ndarray, vx: np.ndarray, radius: float) -> None:
             vx[k] *= f
 
 
+@numba.njit(cache=True)
+def _add_rows(part: np.ndarray, stats: np.ndarray) -> None:
+    """stats[k] += sum over rows of part[:, k] (the per-row partial sums of a parallel pass)."""
+    for r in range(part.shape[0]):
+        for k in range(part.shape[1]):
+            stats[k] += part[r, k]
+
+
 @numba.njit(cache=True, parallel=True, fastmath=True)
 def spmm(indptr, indices, data, x, out):  # noqa: ANN001, ANN201
     """out (rows, bins) = M @ x for CSR M and x (cols, bins)."""
@@ -165,9 +173,7 @@ def dual_data(indptr, indices, data, ubar, p, q, au, sig, lam, stats):  # noqa: 
         part[r, 1] = d1
         part[r, 2] = d2
         part[r, 3] = d3
-    for r in range(rows):
-        for k in range(4):
-            stats[k] += part[r, k]
+    _add_rows(part, stats)
 
 
 @numba.njit(cache=True, parallel=True, fastmath=True)
@@ -250,9 +256,7 @@ def dual_reg(ubar, u, y, sig, radius, method, stats):  # noqa: ANN001, ANN201
         part[i, 1] = d1
         part[i, 2] = d2
         part[i, 3] = d3
-    for i in range(ny):
-        for k in range(4):
-            stats[k] += part[i, k]
+    _add_rows(part, stats)
 
 
 @numba.njit(cache=True, parallel=True, fastmath=True)
@@ -342,9 +346,7 @@ def primal(t_indptr, t_indices, t_data, q, y, u, ubar, tau, nonneg, stats):  # n
         part[i, 0] = p0
         part[i, 1] = p1
         part[i, 2] = p2
-    for i in range(ny):
-        for k in range(3):
-            stats[k] += part[i, k]
+    _add_rows(part, stats)
 
 
 def threads(requested: int | None = None) -> int:

@@ -41,19 +41,25 @@ def hook_url() -> Any:
     server.shutdown()
 
 
-def _finished_job(store: Store, url: str) -> str:
-    row = JobRow(
-        id="job_outbox",
-        owner="u",
-        state="running",
-        algorithm="sleep",
-        algorithm_version="1",
-        params={},
-        webhook_url=url,
+def _add_job(store: Store, job_id: str, state: str, url: str) -> str:
+    store.add_job(
+        JobRow(
+            id=job_id,
+            owner="u",
+            state=state,
+            algorithm="sleep",
+            algorithm_version="1",
+            params={},
+            webhook_url=url,
+        )
     )
-    store.add_job(row)
-    assert store.finish(row.id, "succeeded")
-    return row.id
+    return job_id
+
+
+def _finished_job(store: Store, url: str) -> str:
+    job_id = _add_job(store, "job_outbox", "running", url)
+    assert store.finish(job_id, "succeeded")
+    return job_id
 
 
 def test_delivery_owed_by_a_dead_sender_is_sent_once_its_claim_expires(
@@ -93,16 +99,6 @@ def test_failing_receiver_is_retried_with_the_same_id_then_given_up(
 
 def test_cancel_before_start_queues_a_webhook(settings: Settings, hook_url: str) -> None:
     store = Store(settings.store_url)
-    store.add_job(
-        JobRow(
-            id="job_c",
-            owner="u",
-            state="queued",
-            algorithm="sleep",
-            algorithm_version="1",
-            params={},
-            webhook_url=hook_url,
-        )
-    )
+    _add_job(store, "job_c", "queued", hook_url)
     store.request_cancel("job_c")
     assert len(store.pending_webhooks("job_c")) == 1

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from algorithms.geometry import Parallel3D, VolumeGrid
+from algorithms.geometry import Parallel3D
 from algorithms.shape3d.largesteps import SmoothingSystem
 from algorithms.shape3d.losses import (
     MeshStructure,
@@ -18,7 +18,7 @@ from algorithms.shape3d.losses import (
     nesting_violations,
 )
 from algorithms.shape3d.mesh import MeshPart, icosphere, is_closed_manifold, mesh_volume, remesh
-from algorithms.shape3d.phantoms import core_shell
+from algorithms.shape3d.phantoms import core_shell, normalised_parallel3d
 from algorithms.shape3d.raycast import raycast_mesh
 from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape, relative_volume_error
 
@@ -33,13 +33,7 @@ def _one_torch_thread():
 
 
 def _geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
-    return Parallel3D(
-        angles=tuple(np.deg2rad(angles_deg)),
-        volume=VolumeGrid(shape=(n, n, n), voxel_size=(2.0 / n,) * 3),
-        det_rows=n,
-        det_cols=n,
-        det_spacing=(2.0 / n, 2.0 / n),
-    )
+    return normalised_parallel3d(n, angles_deg, units="mm")
 
 
 def test_regularisers_measure_what_they_claim():
