@@ -30,6 +30,7 @@ import json
 import platform
 import statistics
 import time
+import zlib
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -154,6 +155,7 @@ def single_objects(
     objects: list[str] | None = None,
     rows: list[dict[str, Any]] | None = None,
     save: Any = None,
+    largesteps: bool = True,
 ) -> list[dict[str, Any]]:
     """One row per (object, noise); appended to ``rows`` and ``save()`` called after each."""
     n = size or (64 if quick else 192)
@@ -166,7 +168,8 @@ def single_objects(
         obj = make()
         clean = raycast_mesh(obj.vertices, obj.faces, 1.0, geo, supersample=3)
         for eta in noises:
-            y = noisy(clean, eta, seed=hash(name) % 1000)
+            # crc32, not hash(): str hashes are salted per process, so the noise would differ per run.
+            y = noisy(clean, eta, seed=zlib.crc32(name.encode()) % 1000)
             row: dict[str, Any] = {"object": name, "noise": eta, "faces_true": len(obj.faces)}
             vox = voxel_methods(geo, y, clean, eta)
             for k in ("sirt", "tv"):
@@ -175,7 +178,7 @@ def single_objects(
                 row[f"{k}_surface_px"] = surface_distance(v, f, obj.vertices, obj.faces, pixel)
                 row[f"{k}_seconds"] = vox[k]["seconds"]
             row["tv_lambda_factor"] = vox["tv"]["lambda_factor"]
-            optimizers = ["adam", "largesteps"] if eta == max(noises) else ["adam"]
+            optimizers = ["adam", "largesteps"] if largesteps and eta == max(noises) else ["adam"]
             for optname in optimizers:
                 t0 = time.perf_counter()
                 res = reconstruct_shape(y, geo, shape_options(quick, optname, tmpl))
@@ -331,6 +334,11 @@ def main(argv: list[str] | None = None) -> int:
         help="detector N x N and volume N^3 of the single objects (192; 64 quick)",
     )
     ap.add_argument("--objects", nargs="*", help="subset of the single objects")
+    ap.add_argument(
+        "--no-largesteps",
+        action="store_true",
+        help="single objects: skip the large-steps fit (otherwise run at the highest noise level)",
+    )
     ap.add_argument("--tilts", nargs="*", type=int, default=[72, 18], help="core-shell tilt ranges")
     ap.add_argument(
         "--stretch", type=float, default=1.0, help="core-shell phantom scaled along y (anisotropy)"
@@ -362,7 +370,15 @@ def main(argv: list[str] | None = None) -> int:
         noises = args.noise or ([0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4])
         results["single_size"] = args.size or (64 if args.quick else 192)
         results["single"] = []
-        single_objects(args.quick, noises, args.size, args.objects, results["single"], save)
+        single_objects(
+            args.quick,
+            noises,
+            args.size,
+            args.objects,
+            results["single"],
+            save,
+            not args.no_largesteps,
+        )
     if "coreshell" not in args.skip:
         results["core_shell"] = core_shell_case(args.quick, tuple(args.tilts), args.stretch)
     save()

@@ -36,6 +36,7 @@ from algorithms.shape3d.losses import (
     nesting_violations,
 )
 from algorithms.shape3d.mesh import MeshPart, concat_parts, remesh, split_vertices, template
+from algorithms.shape3d.moments import projection_moments, rotation_to
 from algorithms.shape3d.projector import MeshProjector, MeshTopology
 
 Template = Literal["sphere", "torus", "nested"]
@@ -77,6 +78,9 @@ class ShapeOptions:
     # With known attenuations (fit_attenuations=False, parallel beam): the template's radius from
     # the projection mass, sum_pixels p * pixel area = sum_parts jump * volume (see _mass_radius).
     radius_from_mass: bool = True
+    # Parallel beam over >= 90°: the template is centred on the object's centroid and a torus's
+    # axis turned to the direction of least spread (moments from the projections, moments.py).
+    align_template: bool = True
     max_candidates: int = 1_000_000
 
 
@@ -167,6 +171,8 @@ def reconstruct_shape(
     if initial_parts is None and opt.radius_from_mass and not opt.fit_attenuations:
         radius = _mass_radius(np.asarray(data), geometry, opt, scale) or opt.radius
     parts = initial_parts if initial_parts is not None else template(opt.template, radius)
+    if initial_parts is None and opt.align_template:
+        parts = _aligned_template(parts, np.asarray(data), geometry, scale, opt.template)
     n_labels = max(max(p.inside, p.outside) for p in parts) + 1
     y_norm = float(torch.linalg.vector_norm(y))
 
@@ -345,6 +351,29 @@ def reconstruct_shape(
         broken_pixels=broken,
         seconds=time.perf_counter() - start,
     )
+
+
+def _aligned_template(
+    parts: list[MeshPart],
+    data: np.ndarray,
+    geometry: Parallel3D | Cone3D,
+    scale: float,
+    name: str,
+) -> list[MeshPart]:
+    """The template moved to the data's centroid; a torus also turned into the object's plane.
+
+    A torus template in the wrong plane has to swing its tube through empty space, and the
+    parts it vacates collapse into double-layered fins that no projection sees (measured on a
+    tilted elliptic ring: a quarter of the fitted area, mean surface distance 1.3 px).
+    """
+    if not isinstance(geometry, Parallel3D):
+        return parts
+    moments = projection_moments(data, geometry)
+    if moments is None:
+        return parts
+    shift = np.clip(moments.centroid / scale, -0.5, 0.5)
+    rot = rotation_to(moments.least_spread_axis()) if name == "torus" else np.eye(3)
+    return [replace(p, vertices=p.vertices @ rot.T + shift) for p in parts]
 
 
 def _mass_radius(

@@ -206,6 +206,7 @@ def test_killed_local_worker_process_is_recovered(shared: Any) -> None:
     from workers.store import Store
 
     owner = Store(settings.store_url).get_job(job["id"]).lease_owner  # type: ignore[union-attr]
+    assert owner is not None, "a running job holds a lease"
     pid = int(owner.split(":")[1])
     os.kill(pid, signal.SIGKILL)
     final = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)

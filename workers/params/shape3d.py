@@ -61,6 +61,11 @@ class Shape3DParams(AlgorithmParams):
         description="with known attenuations (fit_attenuations=false, parallel beam) the template "
         "radius follows from the projection mass instead of `radius`",
     )
+    align_template: bool = Field(
+        True,
+        description="parallel beam over >= 90 deg: centre the template on the object's centroid "
+        "and turn a torus into the object's plane (moments from the projections)",
+    )
     attenuation_estimate: Literal["joint", "isotropic"] = Field(
         "isotropic",
         description="how fitted attenuations are estimated: jointly with the surfaces, or "

@@ -42,6 +42,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         fit_attenuations=params.fit_attenuations,
         attenuation_estimate=params.attenuation_estimate,
         radius_from_mass=params.radius_from_mass,
+        align_template=params.align_template,
     )
 
 
