@@ -12,7 +12,8 @@ tables and writes ``benchmarks/results/shape3d.json``.
   volumes by the voxel projector), and the mean surface distance (symmetric, in detector
   pixels) to the true mesh, for ours and for marching-cubes isosurfaces (level mu / 2) of SIRT
   (100 iterations) and TV (PDHG, 200 iterations, lambda = 1.6 sqrt(angles) max(eta, 0.005)
-  rms(y) times the best of {0.3, 1, 3} by residual, i.e. tuned on the truth, as in the paper).
+  rms(y) times the factor 3^k minimising the residual, walked from 1 until it rises, i.e. tuned
+  on the truth, as in the paper).
 - Core-shell (paper B §5.2, Table 2): a rounded-cube core (mu 2.5) in a bipyramid-like shell
   (mu 1), tilt +-72 and +-18 degrees in 3 degree steps, eta 0.05; core and shell volumes of ours
   against SIRT / TV thresholded at the midpoints between the true attenuations.
@@ -110,7 +111,7 @@ def isosurface(volume: np.ndarray, level: float, grid: VolumeGrid) -> tuple[np.n
 
 
 def voxel_methods(geo: Parallel3D, y: np.ndarray, clean: np.ndarray, eta: float) -> dict[str, Any]:
-    """SIRT and TV (best of three weights by residual to the clean data) on the volume grid."""
+    """SIRT and TV (weight minimising the residual to the clean data, bracketed) on the volume grid."""
     op = make_projector(geo)
     yt = torch.as_tensor(y)
     out: dict[str, Any] = {}
@@ -119,15 +120,26 @@ def voxel_methods(geo: Parallel3D, y: np.ndarray, clean: np.ndarray, eta: float)
     out["sirt"] = {"image": x_sirt.numpy(), "seconds": time.perf_counter() - t0}
     rms = float(np.sqrt(np.mean(y.astype(np.float64) ** 2)))
     base = TV_GAIN * np.sqrt(geo.num_angles) * max(eta, 0.005) * rms
-    best = None
-    for factor in (0.3, 1.0, 3.0):
+    tried: dict[float, tuple[float, np.ndarray, float]] = {}
+
+    def run_tv(factor: float) -> float:
         t0 = time.perf_counter()
         x = tv(op, yt, lam=base * factor, iterations=TV_ITERATIONS).image
-        secs = time.perf_counter() - t0
-        r = rel(op.forward(x).numpy(), clean)
-        if best is None or r < best[0]:
-            best = (r, x.numpy(), factor, secs)
-    assert best is not None
+        tried[factor] = (rel(op.forward(x).numpy(), clean), x.numpy(), time.perf_counter() - t0)
+        return tried[factor][0]
+
+    # Walk the ladder 3^k from 1 in the improving direction until the residual rises, so the
+    # chosen weight is a bracketed minimum, not the edge of a fixed grid.
+    step = 1.0 / 3.0 if run_tv(1.0) > run_tv(1.0 / 3.0) else 3.0
+    factor = 1.0 / 3.0 if step < 1 else 1.0
+    while 1e-3 < factor * step < 1e2:
+        if run_tv(factor * step) >= tried[factor][0]:
+            break
+        factor *= step
+    best_factor = min(tried, key=lambda f: tried[f][0])
+    r, img, secs = tried[best_factor]
+    best = (r, img, best_factor, secs)
+    out["tv_candidates"] = {f"{f:.4g}": v[0] for f, v in sorted(tried.items())}
     out["tv"] = {"image": best[1], "seconds": best[3], "lambda_factor": best[2]}
     for k in ("sirt", "tv"):
         out[k]["residual"] = rel(op.forward(torch.as_tensor(out[k]["image"])).numpy(), clean)
@@ -178,6 +190,7 @@ def single_objects(
                 row[f"{k}_surface_px"] = surface_distance(v, f, obj.vertices, obj.faces, pixel)
                 row[f"{k}_seconds"] = vox[k]["seconds"]
             row["tv_lambda_factor"] = vox["tv"]["lambda_factor"]
+            row["tv_candidates"] = vox["tv_candidates"]
             optimizers = ["adam", "largesteps"] if largesteps and eta == max(noises) else ["adam"]
             for optname in optimizers:
                 t0 = time.perf_counter()
