@@ -41,6 +41,22 @@ class DetectorModel:
     def n_angles(self) -> int:
         return len(self.e_u)
 
+    def kernel_args(
+        self,
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, float, float, float, float, int]:
+        """The frame as the leading positional arguments of the numba kernels (same order)."""
+        return (
+            self.kind,
+            self.e_u,
+            self.ray,
+            self.source,
+            self.distance,
+            self.axis_u,
+            self.u0,
+            self.du,
+            self.n_det,
+        )
+
     @property
     def shape(self) -> tuple[int, int]:
         return (self.n_angles, self.n_det)
@@ -195,15 +211,7 @@ def project_label_sinograms(
     out = np.zeros((n_labels, det.n_angles, det.n_det))
     ones = np.ones(len(edges))
     _edge_kernel(
-        det.kind,
-        det.e_u,
-        det.ray,
-        det.source,
-        det.distance,
-        det.axis_u,
-        det.u0,
-        det.du,
-        det.n_det,
+        *det.kernel_args(),
         alm_vertices,
         np.ascontiguousarray(edges, dtype=np.int64),
         np.ascontiguousarray(left, dtype=np.int64),
@@ -278,15 +286,7 @@ def triangle_system_matrix(
 ) -> sp.csr_matrix:
     """Sparse A (A * n_det, F): column t is triangle t's unit-attenuation sinogram (paper A eq. 8-9)."""
     args = (
-        det.kind,
-        det.e_u,
-        det.ray,
-        det.source,
-        det.distance,
-        det.axis_u,
-        det.u0,
-        det.du,
-        det.n_det,
+        *det.kernel_args(),
         vertices,
         np.ascontiguousarray(triangles, dtype=np.int64),
     )
