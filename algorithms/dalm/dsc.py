@@ -557,6 +557,32 @@ def flip_edges(alm: ALM, sweeps: int = 3) -> int:
     return total
 
 
+def _collapse_shortest_first(
+    alm: ALM,
+    topo: Topology,
+    t_idx: np.ndarray,
+    j_idx: np.ndarray,
+    lengths: np.ndarray,
+    max_length: float,
+) -> int:
+    """Collapse the candidate edges (triangle, local edge) shortest first; returns how many."""
+    order = np.argsort(lengths[t_idx, j_idx], kind="stable")
+    return int(
+        _collapse_kernel(
+            alm.vertices,
+            alm.triangles,
+            topo.star_ptr,
+            topo.star_idx,
+            topo.boundary,
+            topo.interface,
+            topo.junction,
+            t_idx[order].astype(np.int64),
+            j_idx[order].astype(np.int64),
+            max_length,
+        )
+    )
+
+
 def collapse_degenerate(
     alm: ALM, params: DSCParams, payload: np.ndarray | None = None, rounds: int = 4
 ) -> tuple[int, np.ndarray | None]:
@@ -569,20 +595,8 @@ def collapse_degenerate(
         t_idx, j_idx = np.nonzero(short | bad_face[:, None])
         if len(t_idx) == 0:
             break
-        order = np.argsort(lengths[t_idx, j_idx], kind="stable")
         topo = build_topology(alm)
-        n = _collapse_kernel(
-            alm.vertices,
-            alm.triangles,
-            topo.star_ptr,
-            topo.star_idx,
-            topo.boundary,
-            topo.interface,
-            topo.junction,
-            t_idx[order].astype(np.int64),
-            j_idx[order].astype(np.int64),
-            -1.0,
-        )
+        n = _collapse_shortest_first(alm, topo, t_idx, j_idx, lengths, -1.0)
         if n == 0:
             break
         payload = compact(alm, payload)
@@ -639,18 +653,8 @@ def resize(alm: ALM, params: DSCParams) -> None:
     )
     t_idx, j_idx = np.nonzero(cand)
     if len(t_idx):
-        order = np.argsort(lengths[t_idx, j_idx], kind="stable")
-        n = _collapse_kernel(
-            alm.vertices,
-            alm.triangles,
-            topo.star_ptr,
-            topo.star_idx,
-            topo.boundary,
-            topo.interface,
-            topo.junction,
-            t_idx[order].astype(np.int64),
-            j_idx[order].astype(np.int64),
-            params.short_edge * params.edge_length,
+        n = _collapse_shortest_first(
+            alm, topo, t_idx, j_idx, lengths, params.short_edge * params.edge_length
         )
         if n:
             compact(alm)
