@@ -12,7 +12,7 @@ tables and writes ``benchmarks/results/shape3d.json``.
   volumes by the voxel projector), and the mean surface distance (symmetric, in detector
   pixels) to the true mesh, for ours and for marching-cubes isosurfaces (level mu / 2) of SIRT
   (100 iterations) and TV (PDHG, 200 iterations, lambda = 1.6 sqrt(angles) max(eta, 0.005)
-  rms(y) times the factor 3^k minimising the residual, walked from 1 until it rises, i.e. tuned
+  rms(y) times the factor 3^k minimising the residual, walked from 3^-4 until it rises, i.e. tuned
   on the truth, as in the paper).
 - Core-shell (paper B §5.2, Table 2): a rounded-cube core (mu 2.5) in a bipyramid-like shell
   (mu 1), tilt +-72 and +-18 degrees in 3 degree steps, eta 0.05; core and shell volumes of ours
@@ -59,6 +59,9 @@ from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape
 RESULTS = Path(__file__).resolve().parent / "results" / "shape3d.json"
 TV_GAIN = 1.6
 TV_ITERATIONS = 200
+# The TV weight walk starts at 3^-4 of the formula's weight: at 192^2, noise 0.4, the star's
+# walk from 1 ended there (the formula was tuned on small grids); the walk goes either way.
+TV_LADDER_START = 3.0**-4
 
 
 def geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
@@ -128,10 +131,11 @@ def voxel_methods(geo: Parallel3D, y: np.ndarray, clean: np.ndarray, eta: float)
         tried[factor] = (rel(op.forward(x).numpy(), clean), x.numpy(), time.perf_counter() - t0)
         return tried[factor][0]
 
-    # Walk the ladder 3^k from 1 in the improving direction until the residual rises, so the
+    # Walk the ladder 3^k from TV_LADDER_START in the improving direction until the residual rises, so the
     # chosen weight is a bracketed minimum, not the edge of a fixed grid.
-    step = 1.0 / 3.0 if run_tv(1.0) > run_tv(1.0 / 3.0) else 3.0
-    factor = 1.0 / 3.0 if step < 1 else 1.0
+    start = TV_LADDER_START
+    step = 1.0 / 3.0 if run_tv(start) > run_tv(start / 3.0) else 3.0
+    factor = start / 3.0 if step < 1 else start
     while 1e-3 < factor * step < 1e2:
         if run_tv(factor * step) >= tried[factor][0]:
             break
