@@ -11,9 +11,9 @@ tables and writes ``benchmarks/results/shape3d.json``.
   the noise-free data (p_hat of the meshes by the same supersampled ray casting; of the SIRT/TV
   volumes by the voxel projector), and the mean surface distance (symmetric, in detector
   pixels) to the true mesh, for ours and for marching-cubes isosurfaces (level mu / 2) of SIRT
-  (100 iterations) and TV (PDHG, 200 iterations, lambda = 1.6 sqrt(angles) max(eta, 0.005)
-  rms(y) times the factor 3^k minimising the residual, walked from 3^-4 until it rises, i.e. tuned
-  on the truth, as in the paper).
+  (100 iterations) and TV (PDHG with adaptive steps, 200 iterations, lambda = 1.6 sqrt(angles)
+  max(eta, 0.005) rms(y) times the factor 3^k minimising the residual, walked from 3^-5 until it
+  rises, i.e. tuned on the truth, as in the paper).
 - Core-shell (paper B §5.2, Table 2): a rounded-cube core (mu 2.5) in a bipyramid-like shell
   (mu 1), tilt +-72 and +-18 degrees in 3 degree steps, eta 0.05; core and shell volumes of ours
   against SIRT / TV thresholded at the midpoints between the true attenuations.
@@ -59,9 +59,9 @@ from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape
 RESULTS = Path(__file__).resolve().parent / "results" / "shape3d.json"
 TV_GAIN = 1.6
 TV_ITERATIONS = 200
-# The TV weight walk starts at 3^-4 of the formula's weight: at 192^2, noise 0.4, the star's
-# walk from 1 ended there (the formula was tuned on small grids); the walk goes either way.
-TV_LADDER_START = 3.0**-4
+# The TV weight walk starts at 3^-5 of the formula's weight: at 192^2, noise 0.4, the star's
+# walk from 1 ended near there (the formula was tuned on small grids); the walk goes either way.
+TV_LADDER_START = 3.0**-5
 
 
 def geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
@@ -127,7 +127,9 @@ def voxel_methods(geo: Parallel3D, y: np.ndarray, clean: np.ndarray, eta: float)
 
     def run_tv(factor: float) -> float:
         t0 = time.perf_counter()
-        x = tv(op, yt, lam=base * factor, iterations=TV_ITERATIONS).image
+        # adaptive step balancing: with the fixed ratio, 200 iterations at 192^3 stalled at a
+        # residual of 0.087 (star, noise 0.4); adaptive reached 0.028 in the same 200.
+        x = tv(op, yt, lam=base * factor, iterations=TV_ITERATIONS, adaptive=True).image
         tried[factor] = (rel(op.forward(x).numpy(), clean), x.numpy(), time.perf_counter() - t0)
         return tried[factor][0]
 
