@@ -87,14 +87,9 @@ class DetectorModel:
 
     def project_points(self, points: np.ndarray) -> np.ndarray:
         """Continuous detector coordinate of each point for each angle, shape (A, P)."""
+        # The point kernel takes the frame without the bin layout (u0, du, n_det).
         return _project_points(
-            self.kind,
-            self.e_u,
-            self.ray,
-            self.source,
-            self.distance,
-            self.axis_u,
-            np.ascontiguousarray(points, dtype=np.float64),
+            *self.kernel_args()[:6], np.ascontiguousarray(points, dtype=np.float64)
         )
 
 
