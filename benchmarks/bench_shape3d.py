@@ -174,8 +174,10 @@ def single_objects(
     rows: list[dict[str, Any]] | None = None,
     save: Any = None,
     largesteps: bool = True,
+    baselines: dict[tuple[str, float], dict[str, Any]] | None = None,
 ) -> list[dict[str, Any]]:
-    """One row per (object, noise); appended to ``rows`` and ``save()`` called after each."""
+    """One row per (object, noise); appended to ``rows`` and ``save()`` called after each.
+    ``baselines``: SIRT/TV rows of an earlier run on the same (deterministic) data, reused."""
     n = size or (64 if quick else 192)
     geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
     pixel = 2.0 / n
@@ -189,14 +191,19 @@ def single_objects(
             # crc32, not hash(): str hashes are salted per process, so the noise would differ per run.
             y = noisy(clean, eta, seed=zlib.crc32(name.encode()) % 1000)
             row: dict[str, Any] = {"object": name, "noise": eta, "faces_true": len(obj.faces)}
-            vox = voxel_methods(geo, y, clean, eta)
-            for k in ("sirt", "tv"):
-                v, f = isosurface(vox[k]["image"], 0.5, geo.volume)
-                row[f"{k}_residual"] = vox[k]["residual"]
-                row[f"{k}_surface_px"] = surface_distance(v, f, obj.vertices, obj.faces, pixel)
-                row[f"{k}_seconds"] = vox[k]["seconds"]
-            row["tv_lambda_factor"] = vox["tv"]["lambda_factor"]
-            row["tv_candidates"] = vox["tv_candidates"]
+            earlier = (baselines or {}).get((name, eta))
+            if earlier is not None:
+                row.update({k: v for k, v in earlier.items() if k.startswith(("sirt_", "tv_"))})
+                row["baselines_from"] = earlier["baselines_from"]
+            else:
+                vox = voxel_methods(geo, y, clean, eta)
+                for k in ("sirt", "tv"):
+                    v, f = isosurface(vox[k]["image"], 0.5, geo.volume)
+                    row[f"{k}_residual"] = vox[k]["residual"]
+                    row[f"{k}_surface_px"] = surface_distance(v, f, obj.vertices, obj.faces, pixel)
+                    row[f"{k}_seconds"] = vox[k]["seconds"]
+                row["tv_lambda_factor"] = vox["tv"]["lambda_factor"]
+                row["tv_candidates"] = vox["tv_candidates"]
             optimizers = ["adam", "largesteps"] if largesteps and eta == max(noises) else ["adam"]
             for optname in optimizers:
                 t0 = time.perf_counter()
@@ -341,6 +348,22 @@ def speed(iterations: int) -> dict[str, Any]:
     }
 
 
+def _earlier_baselines(paths: list[Path], size: int) -> dict[tuple[str, float], dict[str, Any]]:
+    """SIRT/TV rows by (object, noise) from earlier results files (the data are deterministic:
+    ray casting and crc32-seeded noise), a later file's fields winning; rows need the same size."""
+    found: dict[tuple[str, float], dict[str, Any]] = {}
+    for path in paths:
+        doc = json.loads(path.read_text())
+        if doc.get("single_size", size) != size:
+            raise SystemExit(f"{path}: single_size {doc.get('single_size')} != {size}")
+        for row in doc.get("single", doc.get("rows", [])):
+            if "tv_residual" in row:
+                key = (row["object"], float(row["noise"]))
+                names = [n for n in (found.get(key, {}).get("baselines_from"), path.name) if n]
+                found[key] = {**found.get(key, {}), **row, "baselines_from": " + ".join(names)}
+    return found
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="64^2, fewer iterations and noise levels")
@@ -357,6 +380,13 @@ def main(argv: list[str] | None = None) -> int:
         "--no-largesteps",
         action="store_true",
         help="single objects: skip the large-steps fit (otherwise run at the highest noise level)",
+    )
+    ap.add_argument(
+        "--baselines-from",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="single objects: reuse SIRT/TV rows of earlier results files (same size, object, noise)",
     )
     ap.add_argument("--tilts", nargs="*", type=int, default=[72, 18], help="core-shell tilt ranges")
     ap.add_argument(
@@ -389,6 +419,7 @@ def main(argv: list[str] | None = None) -> int:
         noises = args.noise or ([0.4] if args.quick else [0.0, 0.1, 0.2, 0.3, 0.4])
         results["single_size"] = args.size or (64 if args.quick else 192)
         results["single"] = []
+        baselines = _earlier_baselines(args.baselines_from, results["single_size"])
         single_objects(
             args.quick,
             noises,
@@ -397,6 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             results["single"],
             save,
             not args.no_largesteps,
+            baselines,
         )
     if "coreshell" not in args.skip:
         results["core_shell"] = core_shell_case(args.quick, tuple(args.tilts), args.stretch)

@@ -37,6 +37,7 @@ from algorithms.shape3d.losses import (
 )
 from algorithms.shape3d.mesh import MeshPart, concat_parts, remesh, split_vertices, template
 from algorithms.shape3d.moments import projection_moments, rotation_to
+from algorithms.noise_estimate import relative_noise_level
 from algorithms.shape3d.projector import MeshProjector, MeshTopology
 
 Template = Literal["sphere", "torus", "nested"]
@@ -54,6 +55,10 @@ class ShapeOptions:
     learning_rate: float = 0.01
     lr_halve_at: int = 400
     laplacian: float = 10.0  # alpha
+    # Noise-aware alpha (not in the paper, which picks its weights per dataset): alpha is scaled
+    # by 1 + (eta_hat / laplacian_noise_ref)^2, eta_hat the relative noise level estimated blindly
+    # from the data (noise_estimate.py); 0 = off. At eta = 0.4 the factor is ~15 (see docs).
+    laplacian_noise_ref: float = 0.1
     edge: float = 4.0  # beta, from {1, 2, 4, 8, 16, 32}
     flatten: float = 0.01  # gamma
     nesting: float = 1000.0  # kappa, weight of the non-intersection penalty
@@ -81,6 +86,10 @@ class ShapeOptions:
     # Parallel beam over >= 90°: the template is centred on the object's centroid and a torus's
     # axis turned to the direction of least spread (moments from the projections, moments.py).
     align_template: bool = True
+    # Polyak averaging: the result is the mean of the vertex positions and attenuations over the
+    # iterations after this one (0 = the last iterate). Adam's steps never shrink to zero on noisy
+    # data, so the last iterate jitters by a fraction of the learning rate around the optimum.
+    average_from: int = 400
     max_candidates: int = 1_000_000
 
 
@@ -174,6 +183,10 @@ def reconstruct_shape(
     if initial_parts is None and opt.align_template:
         parts = _aligned_template(parts, np.asarray(data), geometry, scale, opt.template)
     n_labels = max(max(p.inside, p.outside) for p in parts) + 1
+    noise_level = relative_noise_level(y.cpu().numpy())
+    alpha = opt.laplacian
+    if opt.laplacian_noise_ref > 0:
+        alpha *= 1.0 + (noise_level / opt.laplacian_noise_ref) ** 2
     y_norm = float(torch.linalg.vector_norm(y))
 
     x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
@@ -203,7 +216,9 @@ def reconstruct_shape(
     if isinstance(geometry, Cone3D):
         margin /= geometry.magnification
     pairs = _nested_pairs(parts)
-    events: list[dict] = []
+    events: list[dict] = [
+        {"event": "noise_estimate", "iteration": 0, "relative_noise": noise_level, "laplacian": alpha}
+    ]
 
     def new_vertex_optimiser(x_now: torch.Tensor):  # noqa: ANN202
         if opt.optimizer == "largesteps":
@@ -223,6 +238,9 @@ def reconstruct_shape(
     records: list[dict[str, float]] = []
     broken = 0
     last_proj: torch.Tensor | None = None
+    x_sum: torch.Tensor | None = None
+    mu_sum = torch.zeros_like(mu_free.detach())
+    averaged = 0
     for it in range(1, opt.iterations + 1):
         if it == opt.lr_halve_at + 1:
             current_lr *= 0.5
@@ -273,7 +291,7 @@ def reconstruct_shape(
         valid = ~out.broken
         resid = (out.projections - y)[valid]
         data_term = resid.square().mean()
-        lap = laplacian_term(xv, struct) if opt.laplacian else zero.sum()
+        lap = laplacian_term(xv, struct) if alpha else zero.sum()
         edg = edge_term(xv, struct) if opt.edge else zero.sum()
         flt = flatten_term(xv, struct) if opt.flatten else zero.sum()
         nest = zero.sum()
@@ -286,7 +304,7 @@ def reconstruct_shape(
                 nest = nest + nesting_penalty(xv[vi], xv[vj], fi, fj, margin)
         loss = (
             data_term
-            + opt.laplacian * lap
+            + alpha * lap
             + opt.edge * edg
             + opt.flatten * flt
             + opt.nesting * nest
@@ -299,6 +317,13 @@ def reconstruct_shape(
             mu_opt.step()
             with torch.no_grad():
                 mu_free.clamp_(min=0.0)
+        averaging = 0 < opt.average_from < it and it - 1 > max(opt.remesh_at, default=0)
+        if averaging:
+            with torch.no_grad():
+                x_now = vertices_of(var, system).detach()
+                x_sum = x_now.clone() if x_sum is None else x_sum + x_now
+                mu_sum += mu_free.detach()
+                averaged += 1
         broken = out.num_broken
         with torch.no_grad():
             residual = float(torch.linalg.vector_norm(out.projections.detach() - y)) / max(
@@ -336,7 +361,12 @@ def reconstruct_shape(
         if stop:
             break
 
-    final_vertices = vertices_of(var, system).detach().cpu().double().numpy()
+    if x_sum is not None and averaged > 0:
+        final_vertices = (x_sum / averaged).cpu().double().numpy()
+        with torch.no_grad():
+            mu_free.copy_(mu_sum / averaged)
+    else:
+        final_vertices = vertices_of(var, system).detach().cpu().double().numpy()
     parts = split_vertices(parts, final_vertices)
     if pairs:
         events.append(_check_nesting(parts, pairs, len(records)))
