@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from algorithms.geometry import Cone3D, Parallel3D
+from algorithms.noise_estimate import relative_noise_level
 from algorithms.operators.base import resolve_device
 from algorithms.progress import Callback, IterationState, notify
 from algorithms.shape3d.largesteps import AdamUniform, SmoothingSystem
@@ -37,8 +38,7 @@ from algorithms.shape3d.losses import (
 )
 from algorithms.shape3d.mesh import MeshPart, concat_parts, remesh, split_vertices, template
 from algorithms.shape3d.moments import projection_moments, rotation_to
-from algorithms.noise_estimate import relative_noise_level
-from algorithms.shape3d.projector import MeshProjector, MeshTopology
+from algorithms.shape3d.projector import MeshProjector, MeshTopology, ProjectionOutput
 
 Template = Literal["sphere", "torus", "nested"]
 Optimizer = Literal["adam", "largesteps"]
@@ -87,9 +87,14 @@ class ShapeOptions:
     # axis turned to the direction of least spread (moments from the projections, moments.py).
     align_template: bool = True
     # Polyak averaging: the result is the mean of the vertex positions and attenuations over the
-    # iterations after this one (0 = the last iterate). Adam's steps never shrink to zero on noisy
+    # iterations after this one (0 = the last iterate; restarted by a later remesh). Adam's steps never shrink to zero on noisy
     # data, so the last iterate jitters by a fraction of the learning rate around the optimum.
     average_from: int = 400
+    # Each detector pixel modelled as the mean of s x s rays over its area (1 = its centre ray):
+    # data integrate over the pixel, and a centre-ray model fitted to them is biased at every
+    # silhouette (measured: 0.5-1.1 % relative error between centre rays and 3 x 3 rays of the
+    # same mesh at 192^2). Costs about s^2 in time.
+    detector_supersample: int = 1
     max_candidates: int = 1_000_000
 
 
@@ -175,7 +180,12 @@ def reconstruct_shape(
         raise ValueError(
             f"data shape {tuple(y.shape)} does not match the geometry {geometry.data_shape}"
         )
-    projector = MeshProjector(geometry, device=dev, max_candidates=opt.max_candidates)
+    sub = int(opt.detector_supersample)
+    if sub < 1:
+        raise ValueError(f"detector_supersample must be >= 1, got {sub}")
+    projector = MeshProjector(
+        supersampled_detector(geometry, sub), device=dev, max_candidates=opt.max_candidates
+    )
     radius = opt.radius
     if initial_parts is None and opt.radius_from_mass and not opt.fit_attenuations:
         radius = _mass_radius(np.asarray(data), geometry, opt, scale) or opt.radius
@@ -193,7 +203,7 @@ def reconstruct_shape(
 
     def project(xn: torch.Tensor, mu_n: torch.Tensor):  # noqa: ANN202
         weights = (mu_n[labels[:, 0]] - mu_n[labels[:, 1]]) / scale
-        return projector(xn * scale, faces, weights, topo)
+        return pool_detector(projector(xn * scale, faces, weights, topo), sub)
 
     # Attenuations in normalised units (mu * scale): least squares on the template's projections.
     if not opt.fit_attenuations and opt.attenuations is None:
@@ -217,7 +227,12 @@ def reconstruct_shape(
         margin /= geometry.magnification
     pairs = _nested_pairs(parts)
     events: list[dict] = [
-        {"event": "noise_estimate", "iteration": 0, "relative_noise": noise_level, "laplacian": alpha}
+        {
+            "event": "noise_estimate",
+            "iteration": 0,
+            "relative_noise": noise_level,
+            "laplacian": alpha,
+        }
     ]
 
     def new_vertex_optimiser(x_now: torch.Tensor):  # noqa: ANN202
@@ -263,6 +278,8 @@ def reconstruct_shape(
             events.append(info)
             x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
             var, system, v_opt = new_vertex_optimiser(x)
+            x_sum, averaged = None, 0  # new vertices: the average restarts
+            mu_sum.zero_()
             if pairs:
                 events.append(_check_nesting(parts, pairs, it - 1))
 
@@ -302,13 +319,7 @@ def reconstruct_shape(
                 fi = torch.as_tensor(parts[i].faces, device=dev)
                 fj = torch.as_tensor(parts[j].faces, device=dev)
                 nest = nest + nesting_penalty(xv[vi], xv[vj], fi, fj, margin)
-        loss = (
-            data_term
-            + alpha * lap
-            + opt.edge * edg
-            + opt.flatten * flt
-            + opt.nesting * nest
-        )
+        loss = data_term + alpha * lap + opt.edge * edg + opt.flatten * flt + opt.nesting * nest
         t1 = time.perf_counter()
         loss.backward()
         t2 = time.perf_counter()
@@ -317,8 +328,7 @@ def reconstruct_shape(
             mu_opt.step()
             with torch.no_grad():
                 mu_free.clamp_(min=0.0)
-        averaging = 0 < opt.average_from < it and it - 1 > max(opt.remesh_at, default=0)
-        if averaging:
+        if 0 < opt.average_from < it:
             with torch.no_grad():
                 x_now = vertices_of(var, system).detach()
                 x_sum = x_now.clone() if x_sum is None else x_sum + x_now
@@ -380,6 +390,32 @@ def reconstruct_shape(
         projections=None if last_proj is None else last_proj.cpu().numpy(),
         broken_pixels=broken,
         seconds=time.perf_counter() - start,
+    )
+
+
+def supersampled_detector(geometry: Parallel3D | Cone3D, sub: int) -> Parallel3D | Cone3D:
+    """The same geometry with each detector pixel split into sub x sub pixels."""
+    if sub == 1:
+        return geometry
+    return replace(
+        geometry,
+        det_rows=geometry.det_rows * sub,
+        det_cols=geometry.det_cols * sub,
+        det_spacing=(geometry.det_spacing[0] / sub, geometry.det_spacing[1] / sub),
+        center_offset=geometry.center_offset * sub,
+    )
+
+
+def pool_detector(out: ProjectionOutput, sub: int) -> ProjectionOutput:
+    """Sub-pixel projections averaged back to detector pixels; a pixel is broken if any part is."""
+    if sub == 1:
+        return out
+    a, r, c = out.projections.shape
+    shape = (a, r // sub, sub, c // sub, sub)
+    return ProjectionOutput(
+        projections=out.projections.reshape(shape).mean(dim=(2, 4)),
+        coverage=out.coverage.reshape(shape).sum(dim=(2, 4)),
+        broken=out.broken.reshape(shape).any(dim=4).any(dim=2),
     )
 
 

@@ -259,3 +259,52 @@ def test_template_radius_from_the_projection_mass_at_known_attenuations():
     opt = ShapeOptions(attenuations=(2.0,), fit_attenuations=False)
     assert _mass_radius(data, geo, opt, 1.0) == pytest.approx(0.55, rel=0.02)
     assert _mass_radius(data, geo, ShapeOptions(), 1.0) is None
+
+
+def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
+    geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
+    v, f = icosphere(1.0, 3)
+    v = v * np.array([0.6, 0.45, 0.5])
+    clean = raycast_mesh(v, f, 1.5, geo, supersample=2)
+    e = np.random.default_rng(1).standard_normal(clean.shape)
+    noisy = (clean + e * 0.3 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+    # alpha = 1 (not the paper's 10, tuned for ~20k faces): on this 1280-face template a
+    # uniform Laplacian ten times stronger would shrink the surface within 40 iterations
+    opt = ShapeOptions(
+        iterations=40,
+        remesh_at=(),
+        learning_rate=0.02,
+        lr_halve_at=30,
+        average_from=30,
+        edge=1.0,
+        laplacian=1.0,
+    )
+    res = reconstruct_shape(noisy, geo, opt)
+    estimate = [e for e in res.events if e["event"] == "noise_estimate"][0]
+    assert estimate["relative_noise"] == pytest.approx(0.3, rel=0.2)
+    assert estimate["laplacian"] == pytest.approx(1 + (estimate["relative_noise"] / 0.1) ** 2)
+    # the averaged mesh still fits: volume and attenuation of the ellipsoid
+    assert relative_volume_error(res.volumes()[1], mesh_volume(v, f)) < 0.15
+    assert res.attenuations[1] == pytest.approx(1.5, rel=0.15)
+    clean_run = reconstruct_shape(clean, geo, opt)
+    assert [e for e in clean_run.events if e["event"] == "noise_estimate"][0]["laplacian"] < 1.05
+
+
+def test_supersampled_detector_pools_to_the_pixel_mean():
+    from algorithms.shape3d.projector import MeshProjector, MeshTopology
+    from algorithms.shape3d.reconstruct import pool_detector, supersampled_detector
+
+    geo = _geometry(12, np.array([0.0, 50.0, 110.0]))
+    fine = supersampled_detector(geo, 3)
+    assert fine.data_shape == (3, 36, 36) and fine.det_spacing[0] == pytest.approx(
+        geo.det_spacing[0] / 3
+    )
+    v, f = icosphere(0.5, 3)
+    v = v + np.array([0.1, -0.05, 0.07])
+    vt = torch.as_tensor(v, dtype=torch.float32)
+    ft = torch.as_tensor(f)
+    w = torch.ones(len(f))
+    out = pool_detector(MeshProjector(fine)(vt, ft, w, MeshTopology.from_faces(ft)), 3)
+    rays = raycast_mesh(v, f, 1.0, geo, supersample=3)  # the same 3 x 3 sub-rays, independently
+    assert out.projections.shape == (3, 12, 12) and out.num_broken == 0
+    np.testing.assert_allclose(out.projections.numpy(), rays, atol=2e-5)

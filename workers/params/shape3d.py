@@ -25,6 +25,29 @@ class Shape3DParams(AlgorithmParams):
         float, Field(gt=0.0, le=1.0, description="Adam step, halved at 80%")
     ] = 0.01
     laplacian: Annotated[float, Field(ge=0.0, le=1e4, description="alpha, eq. 9 weight")] = 10.0
+    laplacian_noise_ref: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=10.0,
+            description="alpha is scaled by 1 + (eta / this)^2, eta the relative noise level "
+            "estimated from the data; 0 = the plain alpha",
+        ),
+    ] = 0.1
+    detector_supersample: Annotated[
+        int,
+        Field(
+            ge=1,
+            le=4,
+            description="each detector pixel modelled as the mean of s x s rays (1: its centre "
+            "ray); about s^2 slower",
+        ),
+    ] = 1
+    average_tail: bool = Field(
+        True,
+        description="the result is the mean of the iterates after the learning-rate halving "
+        "(Polyak averaging) instead of the last iterate",
+    )
     edge: Annotated[float, Field(ge=0.0, le=1e4, description="beta, eq. 10 weight (1-32)")] = 4.0
     flatten: Annotated[float, Field(ge=0.0, le=1e4, description="gamma, eq. 11 weight")] = 0.01
     nesting: Annotated[
