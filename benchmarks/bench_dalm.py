@@ -272,6 +272,12 @@ def main() -> None:
     )
     parser.add_argument("--phantoms", default=None, help="comma-separated subset of the phantoms")
     parser.add_argument("--no-extra", action="store_true", help="skip limited angle and fan beam")
+    parser.add_argument("--only-extra", action="store_true", help="skip Table I")
+    parser.add_argument(
+        "--limited-phantoms",
+        default="three_materials",
+        help="comma-separated phantoms of the limited-angle part (the paper uses its Phantom 2)",
+    )
     parser.add_argument("--out", type=Path, default=RESULTS, help="result file")
     parser.add_argument("--size", type=int, default=None, help="grid size (default 256, quick 128)")
     parser.add_argument("--etas", default=None, help="comma-separated noise levels")
@@ -297,12 +303,16 @@ def main() -> None:
         etas = [float(e) for e in args.etas.split(",")]
     if args.no_extra:
         ranges, fan_names = [], []
+    if args.only_extra:
+        phantoms, etas = [], []
     started = time.perf_counter()
     print(f"Table I ({n}^2, 30 angles over 180 deg, PSNR/SSIM):", flush=True)
     rows = table_i(n, phantoms, etas)
     summary = summarise(rows, etas)
-    print("Limited angle (three_materials, 30 angles, noise-free):", flush=True)
-    limited = limited_angle(n, "three_materials", ranges)
+    print("Limited angle (30 angles, noise-free):", flush=True)
+    limited = [
+        row for name in args.limited_phantoms.split(",") for row in limited_angle(n, name, ranges)
+    ]
     print("Fan beam (30 angles over 360 deg, eta = 0.01):", flush=True)
     fan = fan_beam(n, fan_names, 0.01)
     print()

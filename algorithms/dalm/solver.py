@@ -27,7 +27,7 @@ class DALMParams:
     lambda = 0.01, tau = 0.2, at most 500 iterations); lengths in pixels of the volume grid."""
 
     materials: int = 2
-    init: str = "auto"  # tv_image for full scans, the paper's graph tv for limited angle
+    init: str = "auto"  # tv_image (pixel TV + k-means) at any angular coverage, see docs
     l0: float = 4.0
     alpha: float = 8.0
     pdhg_iterations: int = 200
@@ -39,7 +39,8 @@ class DALMParams:
     patience: int = 5  # consecutive iterations under tol before stopping
     circle_radius: float = 0.5
     relabel_every: int = 10
-    wedge_lambda: bool = True  # lambda * (gap / 30 deg)^2 when the largest angle gap exceeds 30 deg
+    # largest angle gap g over 30 deg: lambda * (g / 30)^2, tol / (g / 30)^2, iterations * g / 30
+    wedge_lambda: bool = True
     background_fixed: bool = True
     max_step: float = 1.0  # in units of l1: no vertex is sent further than this per iteration
 
@@ -52,7 +53,7 @@ class DALMResult:
     initial_nu: np.ndarray | None = None
 
 
-AUTO_GAP = np.deg2rad(30.0)  # init=auto: pixel TV below this missing wedge, graph TV above
+AUTO_GAP = np.deg2rad(30.0)  # a largest gap between views above this is a limited-angle scan
 
 
 def largest_angle_gap(geometry: Parallel2D | Fan2D) -> float:
@@ -255,10 +256,18 @@ def dalm(
     gap = largest_angle_gap(geometry)
     init = params.init
     if init == "auto":
-        init = "tv_image" if gap <= AUTO_GAP else "tv"
+        # re-measured with the limited-angle budget below: the pixel TV init is as good as the
+        # graph TV at +-45 and +-60 deg on two and three materials and far better on six at
+        # +-60 deg (docs/dalm.md), so auto no longer switches to the graph TV there
+        init = "tv_image"
     # a missing wedge wider than AUTO_GAP: the length prior has to fill in the interfaces no ray
-    # grazes, so its weight grows with the square of the wedge
-    lam = params.lam * (max(gap, AUTO_GAP) / AUTO_GAP) ** 2 if params.wedge_lambda else params.lam
+    # grazes, so its weight grows with the square of the wedge; the stopping test compares
+    # displacements that contain lambda * curvature, so its tolerance shrinks by the same factor,
+    # and the prior's slow curvature flow gets a budget that grows with the wedge
+    wedge = max(gap, AUTO_GAP) / AUTO_GAP if params.wedge_lambda else 1.0
+    lam = params.lam * wedge**2
+    tol = params.tol / wedge**2
+    max_iterations = int(round(params.max_iterations * wedge))
     if init == "circle":
         alm = circle_alm(shape, params.l0, params.circle_radius)
         if params.materials > 2:
@@ -291,7 +300,7 @@ def dalm(
     # curvature grows with the object's complexity: crosstalk along rays), regrown by 10% a step
     step = 1.0
     previous_energy = np.inf
-    for it in range(1, params.max_iterations + 1):
+    for it in range(1, max_iterations + 1):
         t1 = time.perf_counter()
         topo = dsc.build_topology(alm)
         edges, left, right = alm.interface_edges(topo.neighbours)
@@ -351,14 +360,14 @@ def dalm(
             callback,
             IterationState(
                 it,
-                params.max_iterations,
+                max_iterations,
                 {"residual": record["residual"], "mean_displacement": record["mean_displacement"]},
                 estimate=alm.copy,
                 stage="deform",
             ),
         )
         # the proposed (not the step-damped) displacement decides convergence
-        calm = calm + 1 if params.tau * magnitude < params.tol and relabelled == 0 else 0
+        calm = calm + 1 if params.tau * magnitude < tol and relabelled == 0 else 0
         if stop or calm >= params.patience:
             break
     # final attenuations for the final mesh

@@ -137,3 +137,20 @@ def test_image_tv_init_labels_the_mesh():
     np.testing.assert_allclose(alm.attenuations[1:], truth[1:], rtol=0.15)
     labels = alm.rasterize((n, n))
     assert dice(labels, sim.labels, 1) > 0.9
+
+
+def test_limited_angle_rule_scales_the_budget_with_the_missing_wedge():
+    """gap g over 30 deg: lambda * (g/30)^2, tol / (g/30)^2 and iterations * g/30 (here 93 deg)."""
+    n = 48
+    geometry = Parallel2D(
+        angles=tuple(np.deg2rad(np.linspace(-45, 45, 30, endpoint=False))),
+        det_count=n,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
+    )
+    sim = simulate_dataset(_disks(2), geometry, noise=0.0, seed=0)
+    assert sim.data is not None
+    kw = {"materials": 2, "init": "circle", "max_iterations": 4, "tol": 0.0}
+    ruled = dalm(sim.data, geometry, DALMParams(**kw))
+    plain = dalm(sim.data, geometry, DALMParams(**kw, wedge_lambda=False))
+    assert len(plain.convergence) == 4
+    assert len(ruled.convergence) == round(4 * 93 / 30)

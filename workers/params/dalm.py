@@ -16,7 +16,7 @@ class DALMParams(AlgorithmParams):
 
     materials: Annotated[int, Field(ge=2, le=16, description="labels including the background")] = 2
     init: Literal["auto", "tv", "tv_image", "fbp", "circle"] = Field(
-        "auto", description="initial segmentation (auto: tv_image unless limited angle, then tv)"
+        "auto", description="initial segmentation (auto: tv_image, pixel TV + k-means)"
     )
     l0: Annotated[float, Field(ge=1.0, le=64.0, description="initial mesh edge length (px)")] = 4.0
     alpha: Annotated[float, Field(ge=0.0, le=1e6, description="graph-TV weight (eq. 11)")] = 8.0
