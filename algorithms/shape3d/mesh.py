@@ -51,18 +51,18 @@ def torus(
     return v, f
 
 
-def template(name: str, radius: float = 0.4) -> list[MeshPart]:
+def template(name: str, radius: float = 0.4, tube: float = 0.6) -> list[MeshPart]:
     """Initial surfaces in the normalised domain (-1, 1)^3 (paper B §5.1, §5.2).
 
-    ``sphere``: icosphere of ``radius`` (1280 faces); ``torus``: R = 1.2 radius, r = 0.6 radius
-    (the authors' 0.48 / 0.24 at radius 0.4; 3200 faces); ``nested``: two icospheres, the inner
-    one at half the radius, labels 1 (shell) and 2 (core).
+    ``sphere``: icosphere of ``radius`` (1280 faces); ``torus``: R = 1.2 radius, r = ``tube``
+    radius (the authors' 0.48 / 0.24 at radius 0.4 and tube 0.6; 3200 faces); ``nested``: two
+    icospheres, the inner one at half the radius, labels 1 (shell) and 2 (core).
     """
     if name == "sphere":
         v, f = icosphere(radius)
         return [MeshPart(v, f, inside=1)]
     if name == "torus":
-        v, f = torus(1.2 * radius, 0.6 * radius)
+        v, f = torus(1.2 * radius, tube * radius)
         return [MeshPart(v, f, inside=1)]
     if name == "nested":
         vo, fo = icosphere(radius)

@@ -51,6 +51,11 @@ class ShapeOptions:
 
     template: Template = "sphere"
     radius: float = 0.4
+    # torus template's tube radius as a fraction of ``radius`` (the authors' 0.6): a thin tube
+    # grows outward into the ring; a thick one must retract from the ring's hole, and what it
+    # leaves there collapses into thin webs (ring_b at 128^2, eta 0.4: 0.6 -> 0.0366, 0.45 ->
+    # 0.0309, 0.3 -> 0.0246 residual; ring_a 0.0144 / - / 0.0153)
+    torus_tube: float = 0.3
     iterations: int = 500
     learning_rate: float = 0.01
     lr_halve_at: int = 400
@@ -189,7 +194,11 @@ def reconstruct_shape(
     radius = opt.radius
     if initial_parts is None and opt.radius_from_mass and not opt.fit_attenuations:
         radius = _mass_radius(np.asarray(data), geometry, opt, scale) or opt.radius
-    parts = initial_parts if initial_parts is not None else template(opt.template, radius)
+    parts = (
+        initial_parts
+        if initial_parts is not None
+        else template(opt.template, radius, opt.torus_tube)
+    )
     if initial_parts is None and opt.align_template:
         parts = _aligned_template(parts, np.asarray(data), geometry, scale, opt.template)
     n_labels = max(max(p.inside, p.outside) for p in parts) + 1
@@ -458,7 +467,8 @@ def _mass_radius(
     mass = float(np.median(data.reshape(data.shape[0], -1).sum(axis=1))) * row_sp * col_sp
     mu = np.concatenate([[0.0], np.asarray(opt.attenuations, dtype=np.float64)]) * scale
     unit = sum(
-        (mu[p.inside] - mu[p.outside]) * p.volume for p in template(opt.template, 1.0)
+        (mu[p.inside] - mu[p.outside]) * p.volume
+        for p in template(opt.template, 1.0, opt.torus_tube)
     )  # normalised units; the world mass is scale^2 times this at r = 1
     if unit <= 0 or mass <= 0:
         return None

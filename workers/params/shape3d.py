@@ -20,6 +20,14 @@ class Shape3DParams(AlgorithmParams):
         float,
         Field(gt=0.0, lt=1.0, description="template radius, fraction of half the field of view"),
     ] = 0.4
+    torus_tube: Annotated[
+        float,
+        Field(
+            gt=0.0,
+            lt=1.2,
+            description="torus template tube radius as a fraction of `radius` (authors: 0.6)",
+        ),
+    ] = 0.3
     iterations: Annotated[int, Field(ge=1, le=5000)] = 500
     learning_rate: Annotated[
         float, Field(gt=0.0, le=1.0, description="Adam step, halved at 80%")

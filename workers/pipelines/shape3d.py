@@ -26,6 +26,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
     return ShapeOptions(
         template=params.template,
         radius=params.radius,
+        torus_tube=params.torus_tube,
         iterations=params.iterations,
         learning_rate=params.learning_rate,
         lr_halve_at=int(round(0.8 * params.iterations)),
