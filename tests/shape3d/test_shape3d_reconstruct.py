@@ -36,6 +36,26 @@ def _geometry(n: int, angles_deg: np.ndarray) -> Parallel3D:
     return normalised_parallel3d(n, angles_deg, units="mm")
 
 
+def _ellipsoid(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """The test ellipsoid (semi-axes 0.6, 0.45, 0.5) as an icosphere mesh."""
+    v, f = icosphere(1.0, subdivisions)
+    return v * np.array([0.6, 0.45, 0.5]), f
+
+
+def _small_fit(iterations: int = 40, **overrides: object) -> ShapeOptions:
+    """A short fit on a coarse template: no remesh, a larger step, beta = 1 (the paper's 4 was
+    tuned for ~20k faces and would shrink a 1280-face template)."""
+    kw: dict = {
+        "iterations": iterations,
+        "remesh_at": (),
+        "learning_rate": 0.02,
+        "lr_halve_at": iterations - 10,
+        "edge": 1.0,
+        "laplacian": 0.0,
+    }
+    return ShapeOptions(**(kw | overrides))
+
+
 def test_regularisers_measure_what_they_claim():
     v, f = icosphere(0.5, 2)
     x = torch.tensor(v)
@@ -82,14 +102,9 @@ def test_a_later_remesh_restores_the_resolution_a_failed_first_one_missed():
 
 def test_sphere_template_fits_an_ellipsoid_and_its_attenuation():
     geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
-    v, f = icosphere(1.0, 4)
-    v = v * np.array([0.6, 0.45, 0.5])
+    v, f = _ellipsoid(4)
     data = raycast_mesh(v, f, 1.5, geo, supersample=2)
-    # Coarse template, coarse detector: the paper's beta = 4 (tuned for ~20k faces) would shrink it.
-    opt = ShapeOptions(
-        iterations=60, remesh_at=(), learning_rate=0.02, lr_halve_at=50, edge=1.0, laplacian=0.0
-    )
-    res = reconstruct_shape(data, geo, opt)
+    res = reconstruct_shape(data, geo, _small_fit(60))
     rec = res.convergence
     assert rec[-1]["residual"] < 0.3 * rec[0]["residual"]
     assert relative_volume_error(res.volumes()[1], mesh_volume(v, f)) < 0.08
@@ -182,20 +197,9 @@ def test_mesh_part_volume_of_nested_materials():
 
 def test_known_attenuations_are_held_fixed():
     geo = _geometry(16, np.linspace(-18, 18, 7))
-    v, f = icosphere(1.0, 4)
-    v = v * np.array([0.6, 0.45, 0.5])
+    v, f = _ellipsoid(4)
     data = raycast_mesh(v, f, 1.5, geo, supersample=2)
-    opt = ShapeOptions(
-        iterations=40,
-        remesh_at=(),
-        learning_rate=0.02,
-        lr_halve_at=30,
-        edge=1.0,
-        laplacian=0.0,
-        attenuations=(1.5,),
-        fit_attenuations=False,
-    )
-    res = reconstruct_shape(data, geo, opt)
+    res = reconstruct_shape(data, geo, _small_fit(attenuations=(1.5,), fit_attenuations=False))
     assert res.attenuations[1] == pytest.approx(1.5, rel=1e-6)
     assert all(r["mu_1"] == pytest.approx(1.5, rel=1e-6) for r in res.convergence)
     assert res.convergence[-1]["residual"] < 0.5 * res.convergence[0]["residual"]
@@ -263,22 +267,13 @@ def test_template_radius_from_the_projection_mass_at_known_attenuations():
 
 def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
     geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
-    v, f = icosphere(1.0, 3)
-    v = v * np.array([0.6, 0.45, 0.5])
+    v, f = _ellipsoid(3)
     clean = raycast_mesh(v, f, 1.5, geo, supersample=2)
     e = np.random.default_rng(1).standard_normal(clean.shape)
     noisy = (clean + e * 0.3 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
     # alpha = 1 (not the paper's 10, tuned for ~20k faces): on this 1280-face template a
     # uniform Laplacian ten times stronger would shrink the surface within 40 iterations
-    opt = ShapeOptions(
-        iterations=40,
-        remesh_at=(),
-        learning_rate=0.02,
-        lr_halve_at=30,
-        average_from=30,
-        edge=1.0,
-        laplacian=1.0,
-    )
+    opt = _small_fit(average_from=30, laplacian=1.0)
     res = reconstruct_shape(noisy, geo, opt)
     estimate = [e for e in res.events if e["event"] == "noise_estimate"][0]
     assert estimate["relative_noise"] == pytest.approx(0.3, rel=0.2)
