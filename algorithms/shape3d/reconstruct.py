@@ -61,9 +61,12 @@ class ShapeOptions:
     lr_halve_at: int = 400
     laplacian: float = 10.0  # alpha
     # Noise-aware alpha (not in the paper, which picks its weights per dataset): alpha is scaled
-    # by 1 + (eta_hat / laplacian_noise_ref)^2, eta_hat the relative noise level estimated blindly
-    # from the data (noise_estimate.py); 0 = off. At eta = 0.4 the factor is ~15 (see docs).
+    # by 1 + (eta_hat / laplacian_noise_ref)^2 * laplacian_measurements_ref / M, eta_hat the
+    # relative noise level estimated blindly from the data (noise_estimate.py), M the number of
+    # measurements; 0 = off. The 1 / M is the MAP weight of a prior against a mean-squared data
+    # term (noise variance / M); the reference is where 0.1 was tuned (30 angles, 128^2).
     laplacian_noise_ref: float = 0.1
+    laplacian_measurements_ref: int = 30 * 128 * 128
     edge: float = 4.0  # beta, from {1, 2, 4, 8, 16, 32}
     flatten: float = 0.01  # gamma
     nesting: float = 1000.0  # kappa, weight of the non-intersection penalty
@@ -205,7 +208,8 @@ def reconstruct_shape(
     noise_level = relative_noise_level(y.cpu().numpy())
     alpha = opt.laplacian
     if opt.laplacian_noise_ref > 0:
-        alpha *= 1.0 + (noise_level / opt.laplacian_noise_ref) ** 2
+        measurements_ratio = opt.laplacian_measurements_ref / y.numel()
+        alpha *= 1.0 + (noise_level / opt.laplacian_noise_ref) ** 2 * measurements_ratio
     y_norm = float(torch.linalg.vector_norm(y))
 
     x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
@@ -240,6 +244,7 @@ def reconstruct_shape(
             "event": "noise_estimate",
             "iteration": 0,
             "relative_noise": noise_level,
+            "measurements": int(y.numel()),
             "laplacian": alpha,
         }
     ]

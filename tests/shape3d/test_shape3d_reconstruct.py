@@ -273,16 +273,34 @@ def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
     noisy = (clean + e * 0.3 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
     # alpha = 1 (not the paper's 10, tuned for ~20k faces): on this 1280-face template a
     # uniform Laplacian ten times stronger would shrink the surface within 40 iterations
-    opt = _small_fit(average_from=30, laplacian=1.0)
+    # (and the noise scaling referred to this detector's measurement count, not 30 x 128^2)
+    opt = _small_fit(average_from=30, laplacian=1.0, laplacian_measurements_ref=noisy.size)
     res = reconstruct_shape(noisy, geo, opt)
     estimate = [e for e in res.events if e["event"] == "noise_estimate"][0]
     assert estimate["relative_noise"] == pytest.approx(0.3, rel=0.2)
+    assert estimate["measurements"] == noisy.size
     assert estimate["laplacian"] == pytest.approx(1 + (estimate["relative_noise"] / 0.1) ** 2)
     # the averaged mesh still fits: volume and attenuation of the ellipsoid
     assert relative_volume_error(res.volumes()[1], mesh_volume(v, f)) < 0.15
     assert res.attenuations[1] == pytest.approx(1.5, rel=0.15)
     clean_run = reconstruct_shape(clean, geo, opt)
     assert [e for e in clean_run.events if e["event"] == "noise_estimate"][0]["laplacian"] < 1.05
+
+
+def test_noise_part_of_the_laplacian_weight_falls_as_one_over_the_measurement_count():
+    # MAP weight of a prior against a mean-squared data term: noise variance / M
+    geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
+    v, f = _ellipsoid(2)
+    clean = raycast_mesh(v, f, 1.0, geo, supersample=2)
+    e = np.random.default_rng(2).standard_normal(clean.shape)
+    noisy = (clean + e * 0.2 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+    weights = []
+    for ref in (noisy.size, 4 * noisy.size):
+        opt = _small_fit(iterations=1, laplacian=2.0, laplacian_measurements_ref=ref)
+        event = reconstruct_shape(noisy, geo, opt).events[0]
+        assert event["event"] == "noise_estimate"
+        weights.append(event["laplacian"])
+    assert weights[1] / 2.0 - 1.0 == pytest.approx(4.0 * (weights[0] / 2.0 - 1.0))
 
 
 def test_supersampled_detector_pools_to_the_pixel_mean():

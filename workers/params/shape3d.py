@@ -38,8 +38,9 @@ class Shape3DParams(AlgorithmParams):
         Field(
             ge=0.0,
             le=10.0,
-            description="alpha is scaled by 1 + (eta / this)^2, eta the relative noise level "
-            "estimated from the data; 0 = the plain alpha",
+            description="alpha is scaled by 1 + (eta / this)^2 * 491520 / M, eta the relative "
+            "noise level estimated from the data, M the number of measurements (491520 = 30 "
+            "angles of 128 x 128); 0 = the plain alpha",
         ),
     ] = 0.1
     detector_supersample: Annotated[
