@@ -19,6 +19,9 @@ long run that is stopped keeps what it measured).
   width 128, B = 512 mid-point samples (the paper's forward model); time per iteration is the
   median of 3 timed iterations after a warm-up one (eager; compiled with --ablation-compiled); quality after a short fit
   (``--ablation-iterations``, lr 1e-3 cosine) since 4500 iterations per row do not fit this CPU.
+- Capacity (``--parts capacity``): the same network fitted straight to the true image (no
+  projections, no noise; ``fit_image``), the ceiling of what this network and step budget can
+  reach, per ``--capacity-widths``.
 - Times are medians on ``--threads`` torch threads (default 1: on this shared 2-core machine two
   threads oversubscribe); ratios are to SIRT measured in the same run.
 """
@@ -360,6 +363,81 @@ def part_compile(args: argparse.Namespace, results: dict[str, Any]) -> None:
         save(results)
 
 
+def fit_image(
+    truth: np.ndarray, width: int, iterations: int, points: int, seed: int = 0
+) -> list[dict[str, float]]:
+    """The representation ceiling: the SIREN fitted straight to the true image (no projections).
+
+    Pixel centres in (-1, 1)^2, ``points`` random pixels per Adam step at the fast preset's
+    learning rate and cosine decay. Fitted without the output ReLU (regression on the zero
+    background would otherwise kill its gradient) and scored with it, i.e. as the reconstruction
+    network is used. What the network reaches here on noise-free, complete data bounds what the
+    same network and step budget can reach from 30 noisy projections.
+    """
+    n = truth.shape[0]
+    centres = (np.arange(n) + 0.5) / n * 2.0 - 1.0
+    yy, xx = np.meshgrid(centres, centres, indexing="ij")
+    coords = torch.as_tensor(np.stack([xx.ravel(), -yy.ravel()], axis=1), dtype=torch.float32)
+    scale = 2.0 / float(np.max(truth))  # targets of order 1, as in the tomographic fit
+    target = torch.as_tensor(truth.ravel() * scale, dtype=torch.float32)
+    torch.manual_seed(seed)
+    model = Siren(SirenConfig(in_features=2, width=width))
+    fast = PRESETS["fast"]
+    optimiser = torch.optim.Adam(model.parameters(), lr=fast.learning_rate)
+    generator = torch.Generator().manual_seed(seed)
+
+    def linear(x: torch.Tensor) -> torch.Tensor:
+        return model.head(model.body(x)).squeeze(-1)
+
+    def image() -> np.ndarray:
+        with torch.no_grad():
+            values = torch.cat([linear(c) for c in coords.split(65536)])
+        return (torch.relu(values) / scale).numpy().reshape(n, n)
+
+    points_log: list[dict[str, float]] = []
+    start = time.perf_counter()
+    for it in range(1, iterations + 1):
+        cosine = 0.5 * (1.0 + math.cos(math.pi * (it - 1) / iterations))
+        for group in optimiser.param_groups:
+            group["lr"] = fast.learning_rate * (
+                fast.lr_final_fraction + (1.0 - fast.lr_final_fraction) * cosine
+            )
+        index = torch.randint(0, coords.shape[0], (points,), generator=generator)
+        loss = torch.mean((linear(coords[index]) - target[index]) ** 2)
+        optimiser.zero_grad(set_to_none=True)
+        loss.backward()
+        optimiser.step()
+        if it % 250 == 0 or it == iterations:
+            point = {"iteration": it, "seconds": round(time.perf_counter() - start, 1)}
+            points_log.append(point | quality(image(), truth))
+            print(f"    width {width}: {points_log[-1]}", flush=True)
+    return points_log
+
+
+def part_capacity(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    """SIREN fitted to the true image: the best this network and budget can do (see fit_image)."""
+    geometry = geometry_for(args.size)
+    rows = results.setdefault("capacity", [])
+    fast = PRESETS["fast"]
+    for key in args.phantoms:
+        fitted = material_phantoms()[PHANTOMS[key]].fitted_to(geometry.volume)
+        truth = fitted.rasterize(geometry.volume, supersample=4)
+        for width in args.capacity_widths:
+            log = fit_image(truth, width, args.capacity_iterations, fast.batch_size * fast.samples)
+            rows.append(
+                {
+                    "phantom": key,
+                    "size": args.size,
+                    "width": width,
+                    "iterations": args.capacity_iterations,
+                    "points_per_step": fast.batch_size * fast.samples,
+                    "final": log[-1],
+                    "checkpoints": log,
+                }
+            )
+            save(results)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="128^2, fine phantom, short fits")
@@ -373,6 +451,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-size", type=int, default=None)
     parser.add_argument("--ablation-iterations", type=int, default=None)
     parser.add_argument("--ablation-compiled", action="store_true")
+    parser.add_argument("--capacity-widths", nargs="+", type=int, default=[128])
+    parser.add_argument("--capacity-iterations", type=int, default=1500)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON file to (re)write")
     args = parser.parse_args(argv)
@@ -403,6 +483,8 @@ def main(argv: list[str] | None = None) -> int:
         part_ablation(args, results)
     if "compile" in args.parts:
         part_compile(args, results)
+    if "capacity" in args.parts:
+        part_capacity(args, results)
     save(results)
     return 0
 
