@@ -13,7 +13,14 @@ import torch
 
 from algorithms.geometry import Geometry, VolumeGrid
 from algorithms.inr.network import Siren, SirenConfig
-from algorithms.inr.rays import RaySet, domain_scale, make_ray_set, sample_points
+from algorithms.inr.rays import (
+    RaySet,
+    clip_rays,
+    domain_half_extent,
+    domain_scale,
+    make_ray_set,
+    sample_points,
+)
 from algorithms.operators.base import resolve_device
 from algorithms.progress import Callback, IterationState, notify
 
@@ -45,12 +52,18 @@ class FitSettings:
     seed: int = 0
     report_every: int = 10
     regulariser_eps: float = 1e-6
+    # Extra lines per step, in uniformly random directions through uniformly random points of the
+    # domain, that enter only the regulariser (0 = the paper's eq. 5 on the measured rays alone,
+    # which acts along the few measured directions only). R is averaged over both sets of lines.
+    regulariser_lines: int = 0
     compile: bool = False
 
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "samples", "report_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.regulariser_lines < 0:
+            raise ValueError(f"regulariser_lines must be >= 0, got {self.regulariser_lines}")
         if self.samples < 2 and self.lam > 0:
             raise ValueError("the ray regulariser needs at least 2 samples per ray")
         if self.lam < 0 or self.learning_rate <= 0 or self.regulariser_eps <= 0:
@@ -235,6 +248,7 @@ def fit_siren(
         raise ValueError(f"{rays.count} rays but {data_np.size} measurements")
 
     length_scale = domain_scale(geometry.volume)
+    half_extent = domain_half_extent(geometry.volume) / length_scale
     data_scale = data_value_scale(data_np)
     target = torch.as_tensor((data_np / data_scale).ravel(), dtype=torch.float32, device=dev)
 
@@ -255,13 +269,18 @@ def fit_siren(
         t_far: torch.Tensor,
         offsets: torch.Tensor,
         measured: torch.Tensor,
+        extra: tuple[torch.Tensor, ...] = (),
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         predicted, values, delta = project(
             model, RaySet(origins, directions, t_near, t_far), offsets
         )
         data_term = torch.mean((predicted - measured) ** 2)
         if lam > 0:
-            reg = ray_regulariser(values, delta, eps).mean()
+            per_ray = ray_regulariser(values, delta, eps)
+            if extra:
+                _, extra_values, extra_delta = project(model, RaySet(*extra[:4]), extra[4])
+                per_ray = torch.cat([per_ray, ray_regulariser(extra_values, extra_delta, eps)])
+            reg = per_ray.mean()
             return data_term + lam * reg, data_term, reg
         return data_term, data_term, torch.zeros_like(data_term)
 
@@ -285,17 +304,21 @@ def fit_siren(
         cursor += batch
         sub = rays.subset(index)
         offsets = _sample_offsets(batch, settings.samples, sample_gen, dev)
-        try:
-            loss, data_term, reg = step_loss(
-                sub.origins, sub.directions, sub.t_near, sub.t_far, offsets, target[index]
+        extra: tuple[torch.Tensor, ...] = ()
+        if lam > 0 and settings.regulariser_lines:
+            lines = random_lines(settings.regulariser_lines, half_extent, generator, dev)
+            extra = (
+                *astuple_rays(lines),
+                _sample_offsets(lines.count, settings.samples, generator, dev),
             )
+        args = (sub.origins, sub.directions, sub.t_near, sub.t_far, offsets, target[index], extra)
+        try:
+            loss, data_term, reg = step_loss(*args)
         except Exception:  # noqa: BLE001 - a failed compilation falls back to eager execution
             if step_loss is eager_loss:
                 raise
             step_loss = eager_loss
-            loss, data_term, reg = step_loss(
-                sub.origins, sub.directions, sub.t_near, sub.t_far, offsets, target[index]
-            )
+            loss, data_term, reg = step_loss(*args)
         for group in optimiser.param_groups:
             group["lr"] = settings.learning_rate * schedule(it)
         optimiser.zero_grad(set_to_none=True)
@@ -329,6 +352,30 @@ def fit_siren(
     result.seconds = time.perf_counter() - start
     result.convergence = records
     return result
+
+
+def astuple_rays(rays: RaySet) -> tuple[torch.Tensor, ...]:
+    return (rays.origins, rays.directions, rays.t_near, rays.t_far)
+
+
+def random_lines(
+    count: int, half_extent: np.ndarray, generator: torch.Generator, device: torch.device
+) -> RaySet:
+    """``count`` lines through uniform points of the box |x_j| <= half_extent_j in uniform
+    directions, clipped to the box (normalised units)."""
+    ndim = len(half_extent)
+    half = torch.as_tensor(half_extent, dtype=torch.float64)
+    points = (2.0 * torch.rand((count, ndim), generator=generator, dtype=torch.float64) - 1) * half
+    directions = torch.randn((count, ndim), generator=generator, dtype=torch.float64)
+    directions /= directions.norm(dim=1, keepdim=True).clamp_min(1e-12)
+    o, d = points.numpy(), directions.numpy()
+    o = o - np.sum(o * d, axis=-1, keepdims=True) * d
+    t_near, t_far = clip_rays(o, d, np.asarray(half_extent, dtype=np.float64))
+
+    def tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
+
+    return RaySet(tensor(o), tensor(d), tensor(t_near), tensor(t_far))
 
 
 def _sample_offsets(

@@ -101,8 +101,14 @@ class ShapeOptions:
     # Each detector pixel modelled as the mean of s x s rays over its area (1 = its centre ray):
     # data integrate over the pixel, and a centre-ray model fitted to them is biased at every
     # silhouette (measured: 0.5-1.1 % relative error between centre rays and 3 x 3 rays of the
-    # same mesh at 192^2). Costs about s^2 in time.
-    detector_supersample: int = 1
+    # same mesh at 192^2). Costs about s^2 per iteration where it acts.
+    detector_supersample: int = 2
+    # Iteration after which the s x s model replaces the centre ray (0 = from the start; None =
+    # from the learning-rate halving): the centre-ray bias matters once the steps are small and
+    # the tail is averaged, so the fine model in the tail alone gets its gain at a fraction of
+    # the cost (star, 192^2, eta 0.4: residual 0.0103 centre ray / 0.0099 s = 2 throughout,
+    # 230 s / 0.0097 s = 2 in the last 100 iterations, 132 s).
+    detector_supersample_from: int | None = None
     max_candidates: int = 1_000_000
 
 
@@ -191,9 +197,18 @@ def reconstruct_shape(
     sub = int(opt.detector_supersample)
     if sub < 1:
         raise ValueError(f"detector_supersample must be >= 1, got {sub}")
-    projector = MeshProjector(
-        supersampled_detector(geometry, sub), device=dev, max_candidates=opt.max_candidates
+    fine_from = (
+        opt.lr_halve_at if opt.detector_supersample_from is None else opt.detector_supersample_from
     )
+    if fine_from < 0:
+        raise ValueError(f"detector_supersample_from must be >= 0, got {fine_from}")
+    projectors = {
+        s: MeshProjector(
+            supersampled_detector(geometry, s), device=dev, max_candidates=opt.max_candidates
+        )
+        for s in {1, sub}
+    }
+    model = {"sub": sub if fine_from == 0 else 1}  # the detector model in use
     radius = opt.radius
     if initial_parts is None and opt.radius_from_mass and not opt.fit_attenuations:
         radius = _mass_radius(np.asarray(data), geometry, opt, scale) or opt.radius
@@ -216,7 +231,8 @@ def reconstruct_shape(
 
     def project(xn: torch.Tensor, mu_n: torch.Tensor):  # noqa: ANN202
         weights = (mu_n[labels[:, 0]] - mu_n[labels[:, 1]]) / scale
-        return pool_detector(projector(xn * scale, faces, weights, topo), sub)
+        s = model["sub"]
+        return pool_detector(projectors[s](xn * scale, faces, weights, topo), s)
 
     # Attenuations in normalised units (mu * scale): least squares on the template's projections.
     if not opt.fit_attenuations and opt.attenuations is None:
@@ -271,6 +287,9 @@ def reconstruct_shape(
     mu_sum = torch.zeros_like(mu_free.detach())
     averaged = 0
     for it in range(1, opt.iterations + 1):
+        if sub > 1 and it == fine_from + 1:
+            model["sub"] = sub
+            events.append({"event": "detector_supersample", "iteration": it - 1, "rays": sub**2})
         if it == opt.lr_halve_at + 1:
             current_lr *= 0.5
             for o in (v_opt, mu_opt):

@@ -141,6 +141,42 @@ def test_ray_regulariser_is_eq5_and_has_finite_gradient_at_zero():
     assert torch.all(missed == 0)
 
 
+@pytest.mark.parametrize("half", [(1.0, 0.5), (1.0, 1.0, 0.25)])
+def test_random_regulariser_lines_are_chords_of_the_box_in_all_directions(half):
+    from algorithms.inr.fit import random_lines
+
+    lines = random_lines(4000, np.array(half), torch.Generator().manual_seed(3), torch.device("cpu"))
+    assert torch.allclose(lines.directions.norm(dim=1), torch.ones(4000))
+    assert torch.all(lines.t_far > lines.t_near)  # through an interior point: never a miss
+    for t in (lines.t_near, lines.t_far):
+        ends = lines.origins + t[:, None] * lines.directions
+        assert torch.all(ends.abs() <= torch.tensor(half) + 1e-5)
+        # each end lies on the box's surface
+        assert torch.all(((ends.abs() - torch.tensor(half)).abs() < 1e-4).any(dim=1))
+    # directions spread over the half circle / sphere, not bunched
+    cos_x = lines.directions[:, 0].abs()
+    assert 0.4 < float(cos_x.mean()) < 0.7
+
+
+def test_regulariser_lines_enter_the_regulariser_only():
+    geometry, data, _ = _disk_problem(16, 6)
+    base = FitSettings(iterations=2, batch_size=32, samples=8, lam=1e-2, report_every=1)
+    plain = fit_siren(geometry, data, network=SirenConfig(width=16), settings=base)
+    extra = fit_siren(
+        geometry,
+        data,
+        network=SirenConfig(width=16),
+        settings=FitSettings(**(base.to_dict() | {"regulariser_lines": 64})),
+    )
+    # same initial network and first batch: the data term agrees, the regulariser does not
+    assert extra.convergence[0]["data"] == pytest.approx(plain.convergence[0]["data"], rel=1e-6)
+    assert extra.convergence[0]["regulariser"] != pytest.approx(
+        plain.convergence[0]["regulariser"], rel=1e-3
+    )
+    with pytest.raises(ValueError, match="regulariser_lines"):
+        FitSettings(regulariser_lines=-1)
+
+
 def test_siren_parameter_counts_match_paper_table2():
     assert count_parameters(Siren(SirenConfig(width=32))) == 3296
     assert count_parameters(Siren(SirenConfig(width=128))) == 50048

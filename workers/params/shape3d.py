@@ -49,9 +49,14 @@ class Shape3DParams(AlgorithmParams):
             ge=1,
             le=4,
             description="each detector pixel modelled as the mean of s x s rays (1: its centre "
-            "ray); about s^2 slower",
+            "ray); about s^2 slower where it acts",
         ),
-    ] = 1
+    ] = 2
+    supersample_tail: bool = Field(
+        True,
+        description="use the s x s detector model only after the learning-rate halving (the "
+        "last 20 %), where its bias correction matters; false: in every iteration",
+    )
     average_tail: bool = Field(
         True,
         description="the result is the mean of the iterates after the learning-rate halving "

@@ -41,6 +41,11 @@ class SirenParams(AlgorithmParams):
     stratified: bool | None = Field(None, description="jitter samples inside their intervals")
     lr_schedule: Literal["constant", "cosine"] | None = None
     compile: bool | None = Field(None, description="torch.compile the loss (falls back to eager)")
+    regulariser_lines: Annotated[int, Field(ge=0, le=262_144)] | None = Field(
+        None,
+        description="extra random-direction lines per iteration in the regulariser only "
+        "(0: the paper's eq. 5 on the measured rays alone)",
+    )
     omega: Annotated[float, Field(gt=0.0, le=1000.0)] = 30.0
     width: Annotated[int, Field(ge=4, le=2048)] = 128
     depth: Annotated[int, Field(ge=0, le=16, description="hidden width x width layers")] = 3

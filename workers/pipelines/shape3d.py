@@ -34,6 +34,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         laplacian=params.laplacian,
         laplacian_noise_ref=params.laplacian_noise_ref,
         detector_supersample=params.detector_supersample,
+        detector_supersample_from=None if params.supersample_tail else 0,
         edge=params.edge,
         flatten=params.flatten,
         nesting=params.nesting,

@@ -28,6 +28,7 @@ _OPTIONAL = (
     "stratified",
     "lr_schedule",
     "compile",
+    "regulariser_lines",
 )
 
 
