@@ -145,7 +145,9 @@ def test_ray_regulariser_is_eq5_and_has_finite_gradient_at_zero():
 def test_random_regulariser_lines_are_chords_of_the_box_in_all_directions(half):
     from algorithms.inr.fit import random_lines
 
-    lines = random_lines(4000, np.array(half), torch.Generator().manual_seed(3), torch.device("cpu"))
+    lines = random_lines(
+        4000, np.array(half), torch.Generator().manual_seed(3), torch.device("cpu")
+    )
     assert torch.allclose(lines.directions.norm(dim=1), torch.ones(4000))
     assert torch.all(lines.t_far > lines.t_near)  # through an interior point: never a miss
     for t in (lines.t_near, lines.t_far):
