@@ -197,10 +197,10 @@ def reconstruct_shape(
     sub = int(opt.detector_supersample)
     if sub < 1:
         raise ValueError(f"detector_supersample must be >= 1, got {sub}")
-    fine_from = (
-        opt.lr_halve_at if opt.detector_supersample_from is None else opt.detector_supersample_from
-    )
-    if fine_from < 0:
+    fine_from = opt.detector_supersample_from
+    if fine_from is None:
+        fine_from = max(opt.lr_halve_at, 0)
+    elif fine_from < 0:
         raise ValueError(f"detector_supersample_from must be >= 0, got {fine_from}")
     projectors = {
         s: MeshProjector(

@@ -303,6 +303,18 @@ def test_noise_part_of_the_laplacian_weight_falls_as_one_over_the_measurement_co
     assert weights[1] / 2.0 - 1.0 == pytest.approx(4.0 * (weights[0] / 2.0 - 1.0))
 
 
+def test_supersampled_detector_model_switches_on_at_the_learning_rate_halving():
+    geo = _geometry(16, np.linspace(0, 180, 6, endpoint=False))
+    v, f = _ellipsoid(2)
+    data = raycast_mesh(v, f, 1.0, geo, supersample=2)
+    res = reconstruct_shape(data, geo, _small_fit(iterations=14, detector_supersample=2))
+    switches = [e for e in res.events if e["event"] == "detector_supersample"]
+    assert switches == [{"event": "detector_supersample", "iteration": 4, "rays": 4}]
+    assert res.projections is not None and res.projections.shape == data.shape
+    with pytest.raises(ValueError, match="detector_supersample_from"):
+        reconstruct_shape(data, geo, _small_fit(iterations=2, detector_supersample_from=-1))
+
+
 def test_supersampled_detector_pools_to_the_pixel_mean():
     from algorithms.shape3d.projector import MeshProjector, MeshTopology
     from algorithms.shape3d.reconstruct import pool_detector, supersampled_detector
