@@ -109,6 +109,11 @@ class ShapeOptions:
     # the cost (star, 192^2, eta 0.4: residual 0.0103 centre ray / 0.0099 s = 2 throughout,
     # 230 s / 0.0097 s = 2 in the last 100 iterations, 132 s).
     detector_supersample_from: int | None = None
+    # After the fit, one offset d along the vertex normals (within +-offset_refit_px detector
+    # pixels) and the attenuations (least squares) re-fitted to the data: the uniform Laplacian
+    # shrinks every surface a little (volume -0.5 to -1.4 % at 192^2, eta 0.4) and the attenuation
+    # grows to compensate. 0 = off. Not with the limited-tilt "isotropic" rule (its mu is fixed).
+    offset_refit_px: float = 0.4
     max_candidates: int = 1_000_000
 
 
@@ -410,6 +415,25 @@ def reconstruct_shape(
             mu_free.copy_(mu_sum / averaged)
     else:
         final_vertices = vertices_of(var, system).detach().cpu().double().numpy()
+    if opt.offset_refit_px > 0 and beam is None:
+        pixel = min(geometry.det_spacing) / scale
+        if isinstance(geometry, Cone3D):
+            pixel /= geometry.magnification
+        xf, mu_all, info = _refit_normal_offset(
+            project,
+            torch.as_tensor(final_vertices, dtype=dtype, device=dev),
+            faces,
+            y,
+            torch.cat([zero, mu_free.detach()]),
+            fit_mu,
+            pixel,
+            opt.offset_refit_px,
+        )
+        info["iteration"] = len(records)
+        events.append(info)
+        final_vertices = xf.cpu().double().numpy()
+        with torch.no_grad():
+            mu_free.copy_(mu_all[1:])
     parts = split_vertices(parts, final_vertices)
     if pairs:
         events.append(_check_nesting(parts, pairs, len(records)))
@@ -584,6 +608,66 @@ def _isotropic_rescale(parts, x, vpart, mu_n, beam, iteration):  # noqa: ANN001,
         torch.as_tensor(mu, dtype=mu_n.dtype, device=mu_n.device),
         info,
     )
+
+
+def _vertex_normals(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unit normals per vertex, the area-weighted mean of its faces' (outward for our meshes)."""
+    f = faces.long()
+    n = torch.linalg.cross(x[f[:, 1]] - x[f[:, 0]], x[f[:, 2]] - x[f[:, 0]], dim=1)
+    acc = torch.zeros_like(x)
+    for k in range(3):
+        acc.index_add_(0, f[:, k], n)
+    return acc / acc.norm(dim=1, keepdim=True).clamp_min(1e-30)
+
+
+def _refit_normal_offset(  # noqa: ANN202
+    project, x, faces, y, mu_n, fit_mu: bool, pixel: float, max_px: float, steps: int = 4
+):  # noqa: ANN001
+    """The offset d along the vertex normals (a grid of 2 steps + 1 points over +-max_px pixels,
+    then the parabola through the best three) and, with ``fit_mu``, the attenuations by least
+    squares, minimising the mean squared misfit to ``y``. Projections are linear in mu, so each d
+    costs one projection per label."""
+    normals = _vertex_normals(x, faces)
+    n_labels = mu_n.numel()
+
+    def evaluate(d: float) -> tuple[float, torch.Tensor]:
+        xd = x + d * normals
+        with torch.no_grad():
+            outs = []
+            for m in range(1, n_labels):
+                unit = torch.zeros_like(mu_n)
+                unit[m] = 1.0
+                outs.append(project(xd, unit))
+            valid = ~torch.stack([o.broken for o in outs]).any(dim=0)
+            a = torch.stack([o.projections[valid].double() for o in outs], dim=1)
+            b = y[valid].double()
+            mu = mu_n.double().clone()
+            if fit_mu and float(a.abs().sum()) > 0:
+                sol = torch.linalg.lstsq(a, b[:, None]).solution.squeeze(1).clamp(min=0.0)
+                if bool(torch.all(torch.isfinite(sol))):
+                    mu[1:] = sol
+            misfit = float((a @ mu[1:] - b).square().mean())
+        return misfit, mu.to(mu_n.dtype)
+
+    h = max_px * pixel / steps
+    grid = [k * h for k in range(-steps, steps + 1)]
+    tried = {d: evaluate(d) for d in grid}
+    k = min(range(len(grid)), key=lambda i: tried[grid[i]][0])
+    if 0 < k < len(grid) - 1:
+        f0, f1, f2 = (tried[grid[i]][0] for i in (k - 1, k, k + 1))
+        curvature = f0 - 2 * f1 + f2
+        if curvature > 0:
+            d_star = grid[k] + 0.5 * h * (f0 - f2) / curvature
+            tried[d_star] = evaluate(d_star)
+    best = min(tried, key=lambda d: tried[d][0])
+    info = {
+        "event": "offset_refit",
+        "offset_px": best / pixel,
+        "misfit_before": tried[0.0][0],
+        "misfit_after": tried[best][0],
+        "attenuations_normalised": tried[best][1][1:].tolist(),
+    }
+    return x + best * normals, tried[best][1], info
 
 
 def _least_squares_attenuations(project, x, y, n_labels, dev, dtype, fallback):  # noqa: ANN001, ANN202

@@ -315,6 +315,36 @@ def test_supersampled_detector_model_switches_on_at_the_learning_rate_halving():
         reconstruct_shape(data, geo, _small_fit(iterations=2, detector_supersample_from=-1))
 
 
+def test_offset_refit_undoes_a_uniform_shrinkage_and_its_attenuation_bias():
+    from algorithms.shape3d.projector import MeshProjector, MeshTopology
+    from algorithms.shape3d.reconstruct import _refit_normal_offset
+
+    geo = _geometry(24, np.linspace(0, 180, 8, endpoint=False))
+    v, f = icosphere(0.5, 3)
+    data = torch.as_tensor(raycast_mesh(v, f, 1.3, geo, supersample=1), dtype=torch.float32)
+    ft = torch.as_tensor(f)
+    projector, topo = MeshProjector(geo), MeshTopology.from_faces(ft)
+
+    def project(x: torch.Tensor, mu: torch.Tensor):  # noqa: ANN202
+        return projector(x, ft, mu[1] * torch.ones(len(f)), topo)
+
+    shrunk = torch.as_tensor(v * 0.96, dtype=torch.float32)  # 0.02 inward = 0.24 px
+    pixel = geo.det_spacing[0]
+    x, mu, info = _refit_normal_offset(
+        project, shrunk, ft, data, torch.tensor([0.0, 1.4]), True, pixel, 0.4
+    )
+    assert info["offset_px"] == pytest.approx(0.24, abs=0.03)
+    assert float(mu[1]) == pytest.approx(1.3, rel=0.01)
+    assert info["misfit_after"] < 0.05 * info["misfit_before"]
+    radii = x.norm(dim=1)
+    assert float(radii.mean()) == pytest.approx(0.5, abs=0.003)
+    # known attenuations: only the offset moves
+    _, mu_known, _ = _refit_normal_offset(
+        project, shrunk, ft, data, torch.tensor([0.0, 1.3]), False, pixel, 0.4
+    )
+    assert float(mu_known[1]) == pytest.approx(1.3)
+
+
 def test_supersampled_detector_pools_to_the_pixel_mean():
     from algorithms.shape3d.projector import MeshProjector, MeshTopology
     from algorithms.shape3d.reconstruct import pool_detector, supersampled_detector
