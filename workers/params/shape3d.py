@@ -52,6 +52,16 @@ class Shape3DParams(AlgorithmParams):
             "ray); about s^2 slower where it acts",
         ),
     ] = 2
+    offset_refit_px: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=4.0,
+            description="after the fit, one offset along the normals within +- this many "
+            "detector pixels and the attenuations re-fitted to the data (undoes the Laplacian's "
+            "shrinkage); 0 = off; not with the limited-tilt isotropic rule",
+        ),
+    ] = 0.4
     supersample_tail: bool = Field(
         True,
         description="use the s x s detector model only after the learning-rate halving (the "

@@ -35,6 +35,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         laplacian_noise_ref=params.laplacian_noise_ref,
         detector_supersample=params.detector_supersample,
         detector_supersample_from=None if params.supersample_tail else 0,
+        offset_refit_px=params.offset_refit_px,
         edge=params.edge,
         flatten=params.flatten,
         nesting=params.nesting,
