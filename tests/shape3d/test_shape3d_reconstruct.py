@@ -265,12 +265,19 @@ def test_template_radius_from_the_projection_mass_at_known_attenuations():
     assert _mass_radius(data, geo, ShapeOptions(), 1.0) is None
 
 
-def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
+def _noisy_ellipsoid(subdivisions: int, mu: float, eta: float, seed: int):  # noqa: ANN202
+    """The test ellipsoid seen at 10 angles on 16^2: geometry, mesh, clean and noisy data
+    (relative Gaussian noise eta = ||e|| / ||p||)."""
     geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
-    v, f = _ellipsoid(3)
-    clean = raycast_mesh(v, f, 1.5, geo, supersample=2)
-    e = np.random.default_rng(1).standard_normal(clean.shape)
-    noisy = (clean + e * 0.3 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+    v, f = _ellipsoid(subdivisions)
+    clean = raycast_mesh(v, f, mu, geo, supersample=2)
+    e = np.random.default_rng(seed).standard_normal(clean.shape)
+    noisy = (clean + e * eta * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+    return geo, v, f, clean, noisy
+
+
+def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
+    geo, v, f, clean, noisy = _noisy_ellipsoid(3, mu=1.5, eta=0.3, seed=1)
     # alpha = 1 (not the paper's 10, tuned for ~20k faces): on this 1280-face template a
     # uniform Laplacian ten times stronger would shrink the surface within 40 iterations
     # (and the noise scaling referred to this detector's measurement count, not 30 x 128^2)
@@ -289,11 +296,7 @@ def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
 
 def test_noise_part_of_the_laplacian_weight_falls_as_one_over_the_measurement_count():
     # MAP weight of a prior against a mean-squared data term: noise variance / M
-    geo = _geometry(16, np.linspace(0, 180, 10, endpoint=False))
-    v, f = _ellipsoid(2)
-    clean = raycast_mesh(v, f, 1.0, geo, supersample=2)
-    e = np.random.default_rng(2).standard_normal(clean.shape)
-    noisy = (clean + e * 0.2 * np.linalg.norm(clean) / np.linalg.norm(e)).astype(np.float32)
+    geo, _, _, _, noisy = _noisy_ellipsoid(2, mu=1.0, eta=0.2, seed=2)
     weights = []
     for ref in (noisy.size, 4 * noisy.size):
         opt = _small_fit(iterations=1, laplacian=2.0, laplacian_measurements_ref=ref)
