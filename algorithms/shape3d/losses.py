@@ -58,13 +58,37 @@ class MeshStructure:
         )
 
 
-def laplacian_term(x: torch.Tensor, s: MeshStructure) -> torch.Tensor:
-    """Eq. 9 (uniform Laplacian), averaged over vertices: mean_k ||x_k - mean of neighbours||^2."""
+def umbrella(x: torch.Tensor, s: MeshStructure) -> torch.Tensor:
+    """The uniform Laplacian per vertex: x_k - mean of its neighbours."""
     nbr = torch.zeros_like(x)
     nbr.index_add_(0, s.edges[:, 0], x[s.edges[:, 1]])
     nbr.index_add_(0, s.edges[:, 1], x[s.edges[:, 0]])
-    lap = x - nbr / s.degree[:, None].clamp(min=1)
+    return x - nbr / s.degree[:, None].clamp(min=1)
+
+
+def laplacian_term(
+    x: torch.Tensor, s: MeshStructure, reference: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 9 (uniform Laplacian), averaged over vertices: mean_k ||x_k - mean of neighbours||^2;
+    with ``reference`` (V, 3), the penalty is on the Laplacian's departure from it."""
+    lap = umbrella(x, s)
+    if reference is not None:
+        lap = lap - reference
     return lap.square().sum(dim=1).mean()
+
+
+def smoothed_curvature_normal(
+    x: torch.Tensor, normals: torch.Tensor, s: MeshStructure, passes: int
+) -> torch.Tensor:
+    """The umbrella's normal component, averaged over ``passes`` rings of neighbours, along
+    ``normals``: the shape's own curvature at scales above the smoothing, without vertex noise."""
+    h = (umbrella(x, s) * normals).sum(dim=1, keepdim=True)
+    for _ in range(passes):
+        acc = h.clone()
+        acc.index_add_(0, s.edges[:, 0], h[s.edges[:, 1]])
+        acc.index_add_(0, s.edges[:, 1], h[s.edges[:, 0]])
+        h = acc / (1 + s.degree[:, None].clamp(min=1))
+    return h * normals
 
 
 def edge_term(x: torch.Tensor, s: MeshStructure) -> torch.Tensor:

@@ -35,6 +35,7 @@ from algorithms.shape3d.losses import (
     laplacian_term,
     nesting_penalty,
     nesting_violations,
+    smoothed_curvature_normal,
 )
 from algorithms.shape3d.mesh import MeshPart, concat_parts, remesh, split_vertices, template
 from algorithms.shape3d.moments import projection_moments, rotation_to
@@ -64,10 +65,29 @@ class ShapeOptions:
     # by 1 + (eta_hat / laplacian_noise_ref)^2 * laplacian_measurements_ref / M, eta_hat the
     # relative noise level estimated blindly from the data (noise_estimate.py), M the number of
     # measurements; 0 = off. The 1 / M is the MAP weight of a prior against a mean-squared data
-    # term (noise variance / M); the reference is where 0.1 was tuned (30 angles, 128^2).
-    laplacian_noise_ref: float = 0.1
+    # term (noise variance / M); the reference was tuned at 30 angles, 128^2 (0.1) and lowered to
+    # 0.08 with the curvature reference, which removes most of alpha's bias (ring_b at 192^2).
+    laplacian_noise_ref: float = 0.08
     laplacian_measurements_ref: int = 30 * 128 * 128
     edge: float = 4.0  # beta, from {1, 2, 4, 8, 16, 32}
+    # The edge term's gradient restricted to the surface's tangent planes: it still evens out the
+    # edge lengths, but no longer acts as mean-curvature flow, which shrinks thin tubes and
+    # fills a ring's hole where the hole is narrower than the tube (ring_b, 192^2, eta 0.4:
+    # residual 0.0180 -> 0.0157).
+    edge_tangential: bool = True
+    # Curvature reference: from ``curvature_reference_from`` on (None = 20 iterations after the
+    # last remesh, or 40 % of the iterations without remeshing), the Laplacian penalises each
+    # umbrella's departure from the surface's own curvature normal, smoothed over
+    # ``curvature_reference_passes`` rings and refreshed every ``curvature_reference_every``
+    # iterations: vertex noise is still damped, curved parts are no longer flattened (the
+    # uniform Laplacian fills the inner side of tight bends). False = the plain eq. 9.
+    curvature_reference: bool = True
+    curvature_reference_from: int | None = None
+    curvature_reference_every: int = 50
+    curvature_reference_passes: int = 4
+    # Keep gamma's flattening term once the curvature reference is on (False: drop it then). It
+    # penalises every dihedral angle, so it too flattens tight bends.
+    flatten_after_reference: bool = False
     flatten: float = 0.01  # gamma
     nesting: float = 1000.0  # kappa, weight of the non-intersection penalty
     nesting_margin_px: float = 1.0
@@ -291,6 +311,8 @@ def reconstruct_shape(
     x_sum: torch.Tensor | None = None
     mu_sum = torch.zeros_like(mu_free.detach())
     averaged = 0
+    lap_reference: torch.Tensor | None = None
+    cref_from = _curvature_reference_start(opt)
     for it in range(1, opt.iterations + 1):
         if sub > 1 and it == fine_from + 1:
             model["sub"] = sub
@@ -317,6 +339,7 @@ def reconstruct_shape(
             x, faces, labels, vpart, topo, struct = _mesh_tensors(parts, dev, dtype)
             var, system, v_opt = new_vertex_optimiser(x)
             x_sum, averaged = None, 0  # new vertices: the average restarts
+            lap_reference = None
             mu_sum.zero_()
             if pairs:
                 events.append(_check_nesting(parts, pairs, it - 1))
@@ -346,9 +369,23 @@ def reconstruct_shape(
         valid = ~out.broken
         resid = (out.projections - y)[valid]
         data_term = resid.square().mean()
-        lap = laplacian_term(xv, struct) if alpha else zero.sum()
-        edg = edge_term(xv, struct) if opt.edge else zero.sum()
-        flt = flatten_term(xv, struct) if opt.flatten else zero.sum()
+        if (
+            cref_from is not None
+            and it > cref_from
+            and (
+                lap_reference is None
+                or (it - 1 - cref_from) % max(opt.curvature_reference_every, 1) == 0
+            )
+        ):
+            with torch.no_grad():
+                xr = xv.detach()
+                lap_reference = smoothed_curvature_normal(
+                    xr, _vertex_normals(xr, faces), struct, opt.curvature_reference_passes
+                )
+        lap = laplacian_term(xv, struct, lap_reference) if alpha else zero.sum()
+        edg = edge_term(_tangential(xv, faces) if opt.edge_tangential else xv, struct) if opt.edge else zero.sum()
+        flatten_on = opt.flatten and (lap_reference is None or opt.flatten_after_reference)
+        flt = flatten_term(xv, struct) if flatten_on else zero.sum()
         nest = zero.sum()
         if pairs and opt.nesting:
             for i, j in pairs:
@@ -618,6 +655,24 @@ def _vertex_normals(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     for k in range(3):
         acc.index_add_(0, f[:, k], n)
     return acc / acc.norm(dim=1, keepdim=True).clamp_min(1e-30)
+
+
+def _curvature_reference_start(opt: ShapeOptions) -> int | None:
+    """The iteration after which the Laplacian is centred on the curvature reference (None: off)."""
+    if not opt.curvature_reference:
+        return None
+    if opt.curvature_reference_from is not None:
+        return max(int(opt.curvature_reference_from), 0)
+    if opt.remesh_at:
+        return max(opt.remesh_at) + 20
+    return int(round(0.4 * opt.iterations))
+
+
+def _tangential(x: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """``x`` in value; in gradient, only the part in each vertex's tangent plane passes."""
+    normals = _vertex_normals(x.detach(), faces)
+    dx = x - x.detach()
+    return x - (dx * normals).sum(dim=1, keepdim=True) * normals
 
 
 def _refit_normal_offset(  # noqa: ANN202

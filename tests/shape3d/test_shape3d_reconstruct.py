@@ -16,11 +16,19 @@ from algorithms.shape3d.losses import (
     flatten_term,
     laplacian_term,
     nesting_violations,
+    smoothed_curvature_normal,
+    umbrella,
 )
 from algorithms.shape3d.mesh import MeshPart, icosphere, is_closed_manifold, mesh_volume, remesh
 from algorithms.shape3d.phantoms import core_shell, normalised_parallel3d
 from algorithms.shape3d.raycast import raycast_mesh
-from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape, relative_volume_error
+from algorithms.shape3d.reconstruct import (
+    ShapeOptions,
+    _tangential,
+    _vertex_normals,
+    reconstruct_shape,
+    relative_volume_error,
+)
 
 
 @pytest.fixture(autouse=True)
@@ -68,6 +76,46 @@ def test_regularisers_measure_what_they_claim():
     assert float(flatten_term(spiky, s)) > 2 * float(flatten_term(x, s))
     with pytest.raises(ValueError, match="closed manifold"):
         MeshStructure.build(torch.tensor(f[1:]), len(v))
+
+
+def test_tangential_edge_gradient_evens_edges_without_shrinking():
+    v, f = icosphere(0.5, 3)
+    rng = np.random.default_rng(0)
+    x = torch.tensor(v * (1 + 0.02 * rng.standard_normal((len(v), 1))), requires_grad=True)
+    faces = torch.tensor(f)
+    s = MeshStructure.build(faces, len(v))
+    xt = _tangential(x, faces)
+    assert torch.equal(xt, x)  # same value
+    edge_term(xt, s).backward()
+    g = x.grad
+    normals = _vertex_normals(x.detach(), faces)
+    along_normal = (g * normals).sum(dim=1).abs()
+    assert float(along_normal.max()) < 1e-9 * float(g.norm(dim=1).max())
+    x_plain = x.detach().clone().requires_grad_(True)
+    edge_term(x_plain, s).backward()
+    # The plain gradient points inward (mean-curvature flow): a descent step shrinks the sphere.
+    assert float((x_plain.grad * normals).sum(dim=1).mean()) > 0.3 * float(x_plain.grad.norm(dim=1).mean())
+    assert float(g.norm()) > 0.05 * float(x_plain.grad.norm())  # tangential part is kept
+
+
+def test_curvature_reference_leaves_the_shape_and_penalises_noise():
+    v, f = icosphere(0.5, 4)
+    faces = torch.tensor(f)
+    x = torch.tensor(v)
+    s = MeshStructure.build(faces, len(v))
+    normals = _vertex_normals(x, faces)
+    ref = smoothed_curvature_normal(x, normals, s, passes=4)
+    # A smooth sphere's own curvature (the umbrella's normal part) is not penalised once it is
+    # the reference; the tangential part (mesh irregularity) still is.
+    lap = umbrella(x, s)
+    normal_part = (lap * normals).sum(dim=1).square().mean()
+    assert float(((lap - ref) * normals).sum(dim=1).square().mean()) < 0.01 * float(normal_part)
+    # ... while vertex noise on top of it still is, nearly in full.
+    rng = np.random.default_rng(1)
+    noise = torch.tensor(0.003 * rng.standard_normal(v.shape))
+    noisy_penalty = float(laplacian_term(x + noise, s, ref))
+    assert noisy_penalty > 0.5 * float(laplacian_term(x + noise, s) - laplacian_term(x, s))
+    assert noisy_penalty > 10 * float(laplacian_term(x, s, ref))
 
 
 def test_large_steps_solve_inverts_the_smoothing_matrix_and_is_differentiable():
@@ -316,6 +364,22 @@ def test_supersampled_detector_model_switches_on_at_the_learning_rate_halving():
     assert res.projections is not None and res.projections.shape == data.shape
     with pytest.raises(ValueError, match="detector_supersample_from"):
         reconstruct_shape(data, geo, _small_fit(iterations=2, detector_supersample_from=-1))
+
+
+def test_curvature_reference_starts_after_the_remeshes_and_ends_the_flattening_term():
+    geo = _geometry(16, np.linspace(0, 180, 6, endpoint=False))
+    v, f = _ellipsoid(2)
+    data = raycast_mesh(v, f, 1.0, geo, supersample=2)
+    opts = _small_fit(iterations=20, flatten=0.01, laplacian=1.0)
+    res = reconstruct_shape(data, geo, opts)  # no remesh: the reference starts at 40 % (8)
+    flat = [r["flatten"] for r in res.convergence]
+    assert all(x > 0 for x in flat[:8]) and all(x == 0 for x in flat[8:])
+    lap_with = [r["laplacian"] for r in res.convergence]
+    plain = reconstruct_shape(data, geo, _small_fit(20, flatten=0.01, laplacian=1.0, curvature_reference=False))
+    assert all(r["flatten"] > 0 for r in plain.convergence)
+    # Centred on the shape's own curvature, the Laplacian penalty drops by far.
+    assert lap_with[10] < 0.5 * plain.convergence[10]["laplacian"]
+    assert lap_with[:8] == pytest.approx([r["laplacian"] for r in plain.convergence[:8]], rel=1e-5)
 
 
 def test_offset_refit_undoes_a_uniform_shrinkage_and_its_attenuation_bias():

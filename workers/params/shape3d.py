@@ -42,7 +42,7 @@ class Shape3DParams(AlgorithmParams):
             "noise level estimated from the data, M the number of measurements (491520 = 30 "
             "angles of 128 x 128); 0 = the plain alpha",
         ),
-    ] = 0.1
+    ] = 0.08
     detector_supersample: Annotated[
         int,
         Field(
@@ -73,7 +73,34 @@ class Shape3DParams(AlgorithmParams):
         "(Polyak averaging) instead of the last iterate",
     )
     edge: Annotated[float, Field(ge=0.0, le=1e4, description="beta, eq. 10 weight (1-32)")] = 4.0
-    flatten: Annotated[float, Field(ge=0.0, le=1e4, description="gamma, eq. 11 weight")] = 0.01
+    edge_tangential: bool = Field(
+        True,
+        description="the edge term moves vertices only within the surface (evens edge lengths "
+        "without shrinking thin parts); false: the paper's eq. 10 gradient in full",
+    )
+    curvature_reference: bool = Field(
+        True,
+        description="after the last remesh, the Laplacian penalises departures from the "
+        "surface's own smoothed curvature rather than all curvature (no flattening of tight "
+        "bends); false: the paper's eq. 9 throughout",
+    )
+    curvature_reference_passes: Annotated[
+        int,
+        Field(
+            ge=0,
+            le=64,
+            description="rings of neighbours the curvature reference is smoothed over",
+        ),
+    ] = 4
+    flatten: Annotated[
+        float,
+        Field(
+            ge=0.0,
+            le=1e4,
+            description="gamma, eq. 11 weight; acts until the curvature reference starts "
+            "(throughout with curvature_reference=false)",
+        ),
+    ] = 0.01
     nesting: Annotated[
         float,
         Field(ge=0.0, le=1e7, description="weight of the nested-part non-intersection penalty"),
