@@ -80,8 +80,9 @@ def laplacian_term(
 def smoothed_curvature_normal(
     x: torch.Tensor, normals: torch.Tensor, s: MeshStructure, passes: int
 ) -> torch.Tensor:
-    """The umbrella's normal component, averaged over ``passes`` rings of neighbours, along
-    ``normals``: the shape's own curvature at scales above the smoothing, without vertex noise."""
+    """The umbrella's normal component after ``passes`` rounds of averaging with the neighbours
+    (a kernel of about 0.9 sqrt(passes) edges), along ``normals``: the shape's own curvature at
+    scales above the kernel, without the vertex noise."""
     h = (umbrella(x, s) * normals).sum(dim=1, keepdim=True)
     for _ in range(passes):
         acc = h.clone()

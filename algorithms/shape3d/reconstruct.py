@@ -84,7 +84,7 @@ class ShapeOptions:
     curvature_reference: bool = True
     curvature_reference_from: int | None = None
     curvature_reference_every: int = 50
-    curvature_reference_passes: int = 4
+    curvature_reference_passes: int = 16
     # Keep gamma's flattening term once the curvature reference is on (False: drop it then). It
     # penalises every dihedral angle, so it too flattens tight bends.
     flatten_after_reference: bool = False

@@ -89,9 +89,10 @@ class Shape3DParams(AlgorithmParams):
         Field(
             ge=0,
             le=64,
-            description="rings of neighbours the curvature reference is smoothed over",
+            description="rounds of neighbour averaging that smooth the curvature reference "
+            "(a kernel of about 0.9 sqrt(passes) edges)",
         ),
-    ] = 4
+    ] = 16
     flatten: Annotated[
         float,
         Field(
