@@ -383,7 +383,11 @@ def reconstruct_shape(
                     xr, _vertex_normals(xr, faces), struct, opt.curvature_reference_passes
                 )
         lap = laplacian_term(xv, struct, lap_reference) if alpha else zero.sum()
-        edg = edge_term(_tangential(xv, faces) if opt.edge_tangential else xv, struct) if opt.edge else zero.sum()
+        edg = (
+            edge_term(_tangential(xv, faces) if opt.edge_tangential else xv, struct)
+            if opt.edge
+            else zero.sum()
+        )
         flatten_on = opt.flatten and (lap_reference is None or opt.flatten_after_reference)
         flt = flatten_term(xv, struct) if flatten_on else zero.sum()
         nest = zero.sum()

@@ -94,7 +94,9 @@ def test_tangential_edge_gradient_evens_edges_without_shrinking():
     x_plain = x.detach().clone().requires_grad_(True)
     edge_term(x_plain, s).backward()
     # The plain gradient points inward (mean-curvature flow): a descent step shrinks the sphere.
-    assert float((x_plain.grad * normals).sum(dim=1).mean()) > 0.3 * float(x_plain.grad.norm(dim=1).mean())
+    assert float((x_plain.grad * normals).sum(dim=1).mean()) > 0.3 * float(
+        x_plain.grad.norm(dim=1).mean()
+    )
     assert float(g.norm()) > 0.05 * float(x_plain.grad.norm())  # tangential part is kept
 
 
