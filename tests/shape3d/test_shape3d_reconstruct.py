@@ -336,7 +336,9 @@ def test_noisy_data_raise_the_laplacian_weight_and_the_tail_is_averaged():
     estimate = [e for e in res.events if e["event"] == "noise_estimate"][0]
     assert estimate["relative_noise"] == pytest.approx(0.3, rel=0.2)
     assert estimate["measurements"] == noisy.size
-    assert estimate["laplacian"] == pytest.approx(1 + (estimate["relative_noise"] / 0.1) ** 2)
+    assert estimate["laplacian"] == pytest.approx(
+        1 + (estimate["relative_noise"] / opt.laplacian_noise_ref) ** 2
+    )
     # the averaged mesh still fits: volume and attenuation of the ellipsoid
     assert relative_volume_error(res.volumes()[1], mesh_volume(v, f)) < 0.15
     assert res.attenuations[1] == pytest.approx(1.5, rel=0.15)
