@@ -175,9 +175,11 @@ def single_objects(
     save: Any = None,
     largesteps: bool = True,
     baselines: dict[tuple[str, float], dict[str, Any]] | None = None,
+    ours_only: bool = False,
 ) -> list[dict[str, Any]]:
     """One row per (object, noise); appended to ``rows`` and ``save()`` called after each.
-    ``baselines``: SIRT/TV rows of an earlier run on the same (deterministic) data, reused."""
+    ``baselines``: SIRT/TV rows of an earlier run on the same (deterministic) data, reused;
+    ``ours_only``: no SIRT/TV where no earlier row exists (our columns only)."""
     n = size or (64 if quick else 192)
     geo = geometry(n, np.linspace(0, 180, 30, endpoint=False))
     pixel = 2.0 / n
@@ -195,7 +197,7 @@ def single_objects(
             if earlier is not None:
                 row.update({k: v for k, v in earlier.items() if k.startswith(("sirt_", "tv_"))})
                 row["baselines_from"] = earlier["baselines_from"]
-            else:
+            elif not ours_only:
                 vox = voxel_methods(geo, y, clean, eta)
                 for k in ("sirt", "tv"):
                     v, f = isosurface(vox[k]["image"], 0.5, geo.volume)
@@ -219,7 +221,8 @@ def single_objects(
                 row[f"{tag}_faces"] = len(p.faces)
                 row[f"{tag}_broken_final"] = res.broken_pixels
                 row[f"{tag}_seconds"] = secs
-            row["ratio_residual_ours_tv"] = row["ours_residual"] / row["tv_residual"]
+            if "tv_residual" in row:
+                row["ratio_residual_ours_tv"] = row["ours_residual"] / row["tv_residual"]
             rows.append(row)
             print(_fmt_single(row), flush=True)
             if save is not None:
@@ -228,6 +231,11 @@ def single_objects(
 
 
 def _fmt_single(r: dict[str, Any]) -> str:
+    if "tv_residual" not in r:
+        return (
+            f"{r['object']:7s} eta {r['noise']:.1f} | residual ours {r['ours_residual']:.4f} | "
+            f"surface ours {r['ours_surface_px']:.2f} px | {r['ours_seconds']:.0f} s (no baselines)"
+        )
     ls = (
         f" | LS {r['ours_largesteps_residual']:.4f} {r['ours_largesteps_surface_px']:.2f}px"
         if "ours_largesteps_residual" in r
@@ -388,6 +396,11 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         help="single objects: reuse SIRT/TV rows of earlier results files (same size, object, noise)",
     )
+    ap.add_argument(
+        "--ours-only",
+        action="store_true",
+        help="single objects: skip SIRT/TV where --baselines-from has no row (our columns only)",
+    )
     ap.add_argument("--tilts", nargs="*", type=int, default=[72, 18], help="core-shell tilt ranges")
     ap.add_argument(
         "--stretch", type=float, default=1.0, help="core-shell phantom scaled along y (anisotropy)"
@@ -429,6 +442,7 @@ def main(argv: list[str] | None = None) -> int:
             save,
             not args.no_largesteps,
             baselines,
+            args.ours_only,
         )
     if "coreshell" not in args.skip:
         results["core_shell"] = core_shell_case(args.quick, tuple(args.tilts), args.stretch)
