@@ -129,6 +129,7 @@ def table_i(n: int, phantoms: list[str], etas: list[float]) -> list[dict]:
             row["DALM"]["iterations"] = len(res.convergence)
             row["DALM"]["timings"] = res.timings
             row["DALM"]["mesh"] = mesh_sizes(res.alm)
+            row["DALM"]["starts"] = res.starts
             rel = np.abs(res.alm.attenuations[1:] - sim.attenuations[1:]) / sim.attenuations[1:]
             row["DALM"]["attenuation_error_max"] = float(rel.max())
             rows.append(row)
@@ -157,6 +158,7 @@ def limited_angle(n: int, name: str, ranges: list[float]) -> list[dict]:
         row: dict[str, Any] = {"phantom": name, "range_deg": [-half, half]}
         for method, labels in seg.items():
             row[method] = {str(k): dice(labels, sim.labels, k) for k in range(1, materials)}
+        row["DALM_starts"] = res.starts
         rows.append(row)
         print(
             f"  {name} [-{half:.0f}, {half:.0f}] deg  "
@@ -182,6 +184,7 @@ def fan_beam(n: int, phantoms: list[str], eta: float) -> list[dict]:
         row: dict[str, Any] = {"phantom": name, "eta": eta}
         for method, img in images.items():
             row[method] = {"psnr": psnr(img, sim.volume), "ssim": ssim(img, sim.volume)}
+        row["DALM"]["starts"] = res.starts
         rows.append(row)
         print(
             f"  fan {name:16s} eta={eta:.2f}  "

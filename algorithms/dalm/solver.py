@@ -43,6 +43,8 @@ class DALMParams:
     wedge_lambda: bool = True
     background_fixed: bool = True
     max_step: float = 1.0  # in units of l1: no vertex is sent further than this per iteration
+    # init=tv_image/auto: one start per TV weight (x mean|A^T p|), the lowest final energy wins
+    tv_weights: tuple[float, ...] = (0.01, 0.003, 0.001)
 
 
 @dataclass
@@ -51,6 +53,8 @@ class DALMResult:
     convergence: list[dict] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     initial_nu: np.ndarray | None = None
+    # one entry per start (tv_weight, final energy, iterations, chosen)
+    starts: list[dict] = field(default_factory=list)
 
 
 AUTO_GAP = np.deg2rad(30.0)  # a largest gap between views above this is a limited-angle scan
@@ -220,79 +224,45 @@ def relabel_triangles(
     return done
 
 
-def dalm(
-    data: np.ndarray,
-    geometry: Parallel2D | Fan2D,
-    params: DALMParams | None = None,
-    *,
-    callback: Callback | None = None,
-    truth_attenuations: np.ndarray | None = None,
-) -> DALMResult:
-    """Segment a 2D sinogram (angles, detector) into ``params.materials`` labels (background
-    included) by deforming an attenuation-labelled mesh (paper A Algorithm 3).
+def _energy(
+    alm: ALM, data: np.ndarray, det: DetectorModel, lam: float, mu_ref: float | None = None
+) -> tuple[float, float]:
+    """Energy (3) of an ALM in the solver's normalised units after re-estimating its attenuations
+    (which it updates): 1/2 ||p - p_hat||^2 / (angles mu_ref^2) + lambda * interface length, with
+    mu_ref the largest attenuation unless given (the loop's scaling; starts are compared with one
+    common mu_ref). Returns (energy, its largest attenuation)."""
+    edges, left, right = alm.interface_edges()
+    per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
+    alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
+    residual = data - np.tensordot(alm.attenuations, per_label, axes=1)
+    mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
+    ref = mu_max if mu_ref is None else mu_ref
+    inner = right >= 0
+    length = float(
+        np.linalg.norm(alm.vertices[edges[inner, 1]] - alm.vertices[edges[inner, 0]], axis=1).sum()
+    )
+    data_term = 0.5 * float(np.sum(residual**2)) / (det.n_angles * ref**2)
+    return float(data_term + lam * length), mu_max
 
-    Works in pixel units of ``geometry.volume``; the returned ALM's vertices are in pixels (x right,
-    y up, origin at the grid centre) and its attenuations per pixel: divide by the voxel size for
-    per-unit-length values. ``truth_attenuations`` (per pixel) adds the paper's Fig. 9b error to
-    the convergence record."""
-    params = params or DALMParams()
-    if params.materials < 2:
-        raise ValueError(
-            f"materials counts the background too and must be >= 2, got {params.materials}"
-        )
-    det = DetectorModel.from_geometry(geometry)
-    data = np.asarray(data, dtype=np.float64)
-    # work in the paper's units (attenuations of order one per pixel) so alpha, lambda and tau
-    # mean the same whatever the data's units: the scale is the attenuation a chord as long as
-    # the detector would need to reach the largest measured value
-    mu_scale = max(float(np.max(np.abs(data))), 1e-30) / (det.n_det * det.du)
-    data = data / mu_scale
-    if data.shape != det.shape:
-        raise ValueError(f"sinogram shape {data.shape} does not match the geometry {det.shape}")
-    shape = (int(geometry.volume.shape[0]), int(geometry.volume.shape[1]))
-    timings = {"initialisation": 0.0, "projection_and_estimates": 0.0, "deformation": 0.0}
-    t0 = time.perf_counter()
-    nu = None
-    gap = largest_angle_gap(geometry)
-    init = params.init
-    if init == "auto":
-        # re-measured with the limited-angle budget below: the pixel TV init is as good as the
-        # graph TV at +-45 and +-60 deg on two and three materials and far better on six at
-        # +-60 deg (docs/dalm.md), so auto no longer switches to the graph TV there
-        init = "tv_image"
-    # a missing wedge wider than AUTO_GAP: the length prior has to fill in the interfaces no ray
-    # grazes, so its weight grows with the square of the wedge; the stopping test compares
-    # displacements that contain lambda * curvature, so its tolerance shrinks by the same factor,
-    # and the prior's slow curvature flow gets a budget that grows with the wedge
-    wedge = max(gap, AUTO_GAP) / AUTO_GAP if params.wedge_lambda else 1.0
-    lam = params.lam * wedge**2
-    tol = params.tol / wedge**2
-    max_iterations = int(round(params.max_iterations * wedge))
-    if init == "circle":
-        alm = circle_alm(shape, params.l0, params.circle_radius)
-        if params.materials > 2:
-            alm.attenuations = np.linspace(0.0, 1.0, params.materials)
-    elif init == "tv_image":
-        alm, nu = image_tv_alm(
-            data, geometry, shape, materials=params.materials, edge_length=params.l0
-        )
-    else:
-        alm, nu = initial_alm(
-            data,
-            det,
-            shape,
-            materials=params.materials,
-            method=init,
-            edge_length=params.l0,
-            alpha=params.alpha,
-            iterations=params.pdhg_iterations,
-        )
-    alm.fixed = np.zeros(alm.num_labels, dtype=bool)
-    alm.fixed[0] = params.background_fixed
+
+def _deform(
+    alm: ALM,
+    data: np.ndarray,
+    det: DetectorModel,
+    params: DALMParams,
+    lam: float,
+    tol: float,
+    max_iterations: int,
+    mu_scale: float,
+    timings: dict[str, float],
+    callback: Callback | None,
+    truth_attenuations: np.ndarray | None,
+    start: int,
+    starts: int,
+) -> tuple[list[dict], bool]:
+    """Algorithm 3's loop on ``alm`` (in place): project, estimate attenuations, displace, label
+    moves, DSC. Returns (the per-iteration records, whether the callback asked to stop)."""
     dsc_params = dsc.DSCParams(edge_length=params.l1)
-    if params.l0 != params.l1:
-        dsc.resize(alm, dsc_params)
-    timings["initialisation"] = time.perf_counter() - t0
     records: list[dict] = []
     n_angles = det.n_angles
     calm = 0
@@ -359,21 +329,158 @@ def dalm(
         stop = notify(
             callback,
             IterationState(
-                it,
-                max_iterations,
-                {"residual": record["residual"], "mean_displacement": record["mean_displacement"]},
+                start * max_iterations + it,
+                starts * max_iterations,
+                {
+                    "residual": record["residual"],
+                    "mean_displacement": record["mean_displacement"],
+                    "start": start + 1,
+                },
                 estimate=alm.copy,
                 stage="deform",
             ),
         )
+        if stop:
+            return records, True
         # the proposed (not the step-damped) displacement decides convergence
         calm = calm + 1 if params.tau * magnitude < tol and relabelled == 0 else 0
-        if stop or calm >= params.patience:
+        if calm >= params.patience:
             break
-    # final attenuations for the final mesh
-    edges, left, right = alm.interface_edges()
-    per_label = project_label_sinograms(alm.vertices, edges, left, right, alm.num_labels, det)
-    alm.attenuations = estimate_attenuations(per_label, data, alm.attenuations, alm.fixed)
+    return records, False
+
+
+def dalm(
+    data: np.ndarray,
+    geometry: Parallel2D | Fan2D,
+    params: DALMParams | None = None,
+    *,
+    callback: Callback | None = None,
+    truth_attenuations: np.ndarray | None = None,
+) -> DALMResult:
+    """Segment a 2D sinogram (angles, detector) into ``params.materials`` labels (background
+    included) by deforming an attenuation-labelled mesh (paper A Algorithm 3).
+
+    With ``init=tv_image`` (and ``auto``) the loop runs once from each TV weight in
+    ``params.tv_weights`` and keeps the result of lowest energy (3): which TV smoothing gives the
+    best starting topology depends on the object (fine pores want little, many close materials
+    want more), and the energy the method minimises tells them apart without the truth.
+
+    Works in pixel units of ``geometry.volume``; the returned ALM's vertices are in pixels (x right,
+    y up, origin at the grid centre) and its attenuations per pixel: divide by the voxel size for
+    per-unit-length values. ``truth_attenuations`` (per pixel) adds the paper's Fig. 9b error to
+    the convergence record."""
+    params = params or DALMParams()
+    if params.materials < 2:
+        raise ValueError(
+            f"materials counts the background too and must be >= 2, got {params.materials}"
+        )
+    if not params.tv_weights or any(not (w > 0.0) for w in params.tv_weights):
+        raise ValueError(
+            f"tv_weights must be one or more positive numbers, got {params.tv_weights}"
+        )
+    det = DetectorModel.from_geometry(geometry)
+    data = np.asarray(data, dtype=np.float64)
+    # work in the paper's units (attenuations of order one per pixel) so alpha, lambda and tau
+    # mean the same whatever the data's units: the scale is the attenuation a chord as long as
+    # the detector would need to reach the largest measured value
+    mu_scale = max(float(np.max(np.abs(data))), 1e-30) / (det.n_det * det.du)
+    data = data / mu_scale
+    if data.shape != det.shape:
+        raise ValueError(f"sinogram shape {data.shape} does not match the geometry {det.shape}")
+    shape = (int(geometry.volume.shape[0]), int(geometry.volume.shape[1]))
+    timings = {"initialisation": 0.0, "projection_and_estimates": 0.0, "deformation": 0.0}
+    t0 = time.perf_counter()
+    gap = largest_angle_gap(geometry)
+    init = params.init
+    if init == "auto":
+        # re-measured with the limited-angle budget below: the pixel TV init is as good as the
+        # graph TV at +-45 and +-60 deg on two and three materials and far better on six at
+        # +-60 deg (docs/dalm.md), so auto no longer switches to the graph TV there
+        init = "tv_image"
+    # a missing wedge wider than AUTO_GAP: the length prior has to fill in the interfaces no ray
+    # grazes, so its weight grows with the square of the wedge; the stopping test compares
+    # displacements that contain lambda * curvature, so its tolerance shrinks by the same factor,
+    # and the prior's slow curvature flow gets a budget that grows with the wedge
+    wedge = max(gap, AUTO_GAP) / AUTO_GAP if params.wedge_lambda else 1.0
+    lam = params.lam * wedge**2
+    tol = params.tol / wedge**2
+    max_iterations = int(round(params.max_iterations * wedge))
+    weights: tuple[float | None, ...] = tuple(params.tv_weights) if init == "tv_image" else (None,)
+    runs: list[tuple[ALM, list[dict], np.ndarray | None]] = []
+    starts: list[dict] = []
+    for index, weight in enumerate(weights):
+        t_init = time.perf_counter()
+        alm, nu = _initial(data, geometry, det, shape, params, init, weight)
+        alm.fixed = np.zeros(alm.num_labels, dtype=bool)
+        alm.fixed[0] = params.background_fixed
+        if params.l0 != params.l1:
+            dsc.resize(alm, dsc.DSCParams(edge_length=params.l1))
+        timings["initialisation"] += time.perf_counter() - t_init
+        records, stopped = _deform(
+            alm,
+            data,
+            det,
+            params,
+            lam,
+            tol,
+            max_iterations,
+            mu_scale,
+            timings,
+            callback,
+            truth_attenuations,
+            index,
+            len(weights),
+        )
+        runs.append((alm, records, nu))
+        starts.append({"tv_weight": weight, "iterations": len(records), "chosen": False})
+        if stopped:
+            break
+    # the final attenuations for every final mesh, then one data scaling for all starts
+    mu_ref = max(_energy(run[0], data, det, lam)[1] for run in runs)
+    energies = [_energy(run[0], data, det, lam, mu_ref)[0] for run in runs]
+    chosen = int(np.argmin(energies))
+    for entry, energy in zip(starts, energies, strict=True):
+        entry["energy"] = float(energy)
+    starts[chosen]["chosen"] = True
+    alm, records, nu = runs[chosen]
     alm.attenuations = alm.attenuations * mu_scale
     timings["total"] = time.perf_counter() - t0
-    return DALMResult(alm, records, timings, nu)
+    return DALMResult(alm, records, timings, nu, starts)
+
+
+def _initial(
+    data: np.ndarray,
+    geometry: Parallel2D | Fan2D,
+    det: DetectorModel,
+    shape: tuple[int, int],
+    params: DALMParams,
+    init: str,
+    tv_weight: float | None,
+) -> tuple[ALM, np.ndarray | None]:
+    """The initial ALM of paper A §IV (``tv``, ``fbp``), of the pixel TV image (``tv_image``, with
+    TV weight ``tv_weight``) or one disk (``circle``); returns (ALM, the initial image if any)."""
+    if init == "circle":
+        alm = circle_alm(shape, params.l0, params.circle_radius)
+        if params.materials > 2:
+            alm.attenuations = np.linspace(0.0, 1.0, params.materials)
+        return alm, None
+    if init == "tv_image":
+        assert tv_weight is not None
+        return image_tv_alm(
+            data,
+            geometry,
+            shape,
+            materials=params.materials,
+            edge_length=params.l0,
+            weight=tv_weight,
+        )
+    return initial_alm(
+        data,
+        det,
+        shape,
+        materials=params.materials,
+        method=init,
+        edge_length=params.l0,
+        alpha=params.alpha,
+        iterations=params.pdhg_iterations,
+    )

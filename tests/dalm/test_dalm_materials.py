@@ -154,3 +154,37 @@ def test_limited_angle_rule_scales_the_budget_with_the_missing_wedge():
     plain = dalm(sim.data, geometry, DALMParams(**kw, wedge_lambda=False))
     assert len(plain.convergence) == 4
     assert len(ruled.convergence) == round(4 * 93 / 30)
+
+
+def test_multi_start_keeps_the_start_of_lowest_energy():
+    """init=tv_image runs once per TV weight and keeps the lowest final energy (eq. 3); each
+    start's result is the single-start run with that weight."""
+    n = 64
+    geometry = Parallel2D(
+        angles=tuple(np.linspace(0.0, np.pi, 30, endpoint=False)),
+        det_count=n,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
+    )
+    from algorithms.phantoms.materials import material_phantoms
+
+    # a foam too fine for 64 px: the two TV smoothings give different segmentations
+    sim = simulate_dataset(material_phantoms()["foam"], geometry, noise=0.02, seed=0)
+    weights = (0.03, 0.001)
+    both = dalm(sim.data, geometry, DALMParams(materials=3, init="tv_image", tv_weights=weights))
+    assert [s["tv_weight"] for s in both.starts] == list(weights)
+    energies = [s["energy"] for s in both.starts]
+    assert all(isinstance(e, float) for e in energies) and energies[0] != energies[1]
+    chosen = int(np.argmin(energies))
+    assert [s["chosen"] for s in both.starts] == [i == chosen for i in range(2)]
+    single = dalm(
+        sim.data, geometry, DALMParams(materials=3, init="tv_image", tv_weights=(weights[chosen],))
+    )
+    assert len(single.starts) == 1 and single.starts[0]["chosen"]
+    np.testing.assert_array_equal(single.alm.rasterize((n, n)), both.alm.rasterize((n, n)))
+    assert len(single.convergence) == both.starts[chosen]["iterations"]
+    # inits without a TV weight start once
+    circle = dalm(sim.data, geometry, DALMParams(materials=3, init="circle", max_iterations=3))
+    assert len(circle.convergence) == 3
+    assert [s["tv_weight"] for s in circle.starts] == [None]
+    with pytest.raises(ValueError, match="tv_weights"):
+        dalm(sim.data, geometry, DALMParams(materials=3, tv_weights=()))

@@ -49,7 +49,10 @@ def test_dalm_is_in_the_catalogue_with_paper_defaults():
         0.2,
     )
     assert params.iterations == 500 and params.init == "auto" and params.lam == 0.3
-    assert params.wedge_lambda is True
+    assert params.wedge_lambda is True and params.tv_weights == [0.01, 0.003, 0.001]
+    for bad in ([], [0.0], [0.1] * 7, [2.0]):
+        with pytest.raises(ValueError):
+            DALMParams.model_validate({"tv_weights": bad})
     assert DALMParams.model_validate({"lambda": 0.5}).lam == 0.5
     with pytest.raises(ValueError):
         DALMParams.model_validate({"materials": 1})
@@ -73,6 +76,7 @@ def _check_outputs(outdir, sim):
     conv = json.loads((outdir / "convergence.json").read_text())
     assert conv["records"] and "residual" in conv["records"][0]
     assert "mean_displacement" in conv["records"][-1]
+    assert sum(start["chosen"] for start in conv["starts"]) == 1
     import trimesh
 
     scene = trimesh.load(outdir / "mesh.glb")

@@ -36,6 +36,15 @@ class DALMParams(AlgorithmParams):
     relabel_every: Annotated[
         int, Field(ge=0, le=1000, description="label moves every n (0 = off)")
     ] = 10
+    tv_weights: Annotated[
+        list[Annotated[float, Field(gt=0.0, le=1.0)]],
+        Field(
+            min_length=1,
+            max_length=6,
+            description="init tv_image/auto: one start per TV weight (x mean|A^T p|); "
+            "the lowest final energy (eq. 3) is kept",
+        ),
+    ] = [0.01, 0.003, 0.001]
     wedge_lambda: bool = Field(
         True, description="limited angle: lambda * (largest angle gap / 30 deg)^2 above 30 deg"
     )

@@ -35,6 +35,7 @@ def solver_params(params: DALMParams) -> SolverParams:
         circle_radius=params.circle_radius,
         relabel_every=params.relabel_every,
         wedge_lambda=params.wedge_lambda,
+        tv_weights=tuple(params.tv_weights),
     )
 
 
@@ -98,6 +99,7 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         seconds=seconds,
         timings=result.timings,
         attenuations=mu_world.tolist(),
+        starts=result.starts,
     )
     ctx.progress(stage="done", fraction=1.0, message=f"{len(result.convergence)} iterations")
     return {
@@ -108,4 +110,5 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         "vertices": int(len(alm.vertices)),
         "seconds": seconds,
         "center_offset_used": ds.meta.get("center_offset_used"),
+        "starts": result.starts,
     }
