@@ -105,6 +105,15 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=main)
 
 
+def _is_3d(phantom: str) -> bool:
+    """Whether the named phantom exists only in 3D (``*_3d`` and the shape3d mesh phantoms)."""
+    if phantom.endswith("_3d"):
+        return True
+    from algorithms.shape3d.phantoms import PHANTOMS as MESH_PHANTOMS
+
+    return phantom in MESH_PHANTOMS
+
+
 def _geometry(args: argparse.Namespace, is3d: bool) -> Any:
     from algorithms.geometry_schema import parse_geometry
     from algorithms.simulate import default_geometry
@@ -151,7 +160,7 @@ def main(args: argparse.Namespace) -> int:
         return _fail("a PHANTOM name is needed (tomoseg simulate --list shows them)")
     if args.output is None:
         return _fail("-o FILE.h5 is needed")
-    is3d = args.phantom.endswith("_3d")
+    is3d = _is_3d(args.phantom)
     try:
         geometry = _geometry(args, is3d)
         request = SimulationRequest(

@@ -158,3 +158,18 @@ def test_progress_bar_reports_iteration_and_residual(capsys) -> None:
     bar.close()
     err = capsys.readouterr().err
     assert "it 5/10" in err and "residual 0.1" in err and "50%" in err
+
+
+@pytest.mark.parametrize("phantom", ["shepp_logan_3d", "mesh-star", "core-shell"])
+def test_simulate_defaults_to_parallel3d_for_3d_phantoms(
+    phantom: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    """--help promises parallel3d for 3D phantoms when --type is left out (mesh phantoms too)."""
+    out = tmp_path / "m.h5"
+    code, _, err = _run(
+        ["simulate", phantom, "-o", str(out), "--size", "12", "--angles", "4"], capsys
+    )
+    assert code == 0, err
+    with h5py.File(out) as f:
+        assert json.loads(f["tomoseg/geometry"][()])["type"] == "parallel3d"
+        assert f["exchange/data"].shape == (4, 12, 12)
