@@ -290,40 +290,55 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     abl = results.setdefault("ablation", {"width": [], "samples": []})
     geometry = geometry_for(args.ablation_size)
     data, truth = simulate(material_phantoms()["fine_features"], geometry, 0.0)
+    lr = args.ablation_lr
     short = FitSettings(
         iterations=max(1, args.ablation_iterations),
         lam=1e-4,  # the paper's ablation value (§3.2)
         batch_size=512,
-        learning_rate=1e-3,
+        learning_rate=lr,
         lr_schedule="cosine",
     )
-    widths = [32, 64, 128, 256, 512]
-    samples = [64, 128, 256, 512, 1024]
-    for kind, values in (("width", widths), ("samples", samples)):
+
+    def rate(row: dict[str, Any]) -> float:
+        return float(row.get("learning_rate", 1e-3))  # rows of earlier runs used 1e-3
+
+    for kind, values in (("width", args.ablation_widths), ("samples", args.ablation_samples)):
         for value in values:
             width, n = (value, 256) if kind == "width" else (128, value)
             done = [
-                r for r in abl["width"] + abl["samples"] if (r["width"], r["samples"]) == (width, n)
+                r
+                for r in abl["width"] + abl["samples"]
+                if (r["width"], r["samples"]) == (width, n) and rate(r) == lr
             ]
             if done:  # resume a stopped run; the (128, 256) row serves both tables
                 if done[0] not in abl[kind]:
                     abl[kind].append(done[0])
                 continue
-            print(f"\n[ablation] width {width} N {n}", flush=True)
-            row: dict[str, Any] = {"width": width, "samples": n}
+            print(f"\n[ablation] width {width} N {n} lr {lr:g}", flush=True)
+            row: dict[str, Any] = {"width": width, "samples": n, "learning_rate": lr}
             row["params"] = count_parameters(Siren(SirenConfig(width=width)))
             row["s_per_iter_eager"] = time_per_iteration(width, n)
             if args.ablation_compiled:
                 row["s_per_iter_compiled"] = time_per_iteration(width, n, compiled=True)
             if args.ablation_iterations > 0 and (kind == "width" or n != 256):
+                # more samples than twice the grid size resolve nothing more: such rows are
+                # fitted with that cap, and a fit already run with the same (width, N) is reused
                 n_fit = min(n, args.ablation_size * 2)
-                settings = replace(short, samples=n_fit)
-                fitted = fit_siren(
-                    geometry, data, network=SirenConfig(width=width), settings=settings
-                )
-                row |= quality(fitted.function.sample(), truth)
-                row["fit_samples"] = n_fit
-                row["fit_seconds"] = fitted.seconds
+                same = [
+                    r
+                    for r in abl["width"] + abl["samples"]
+                    if r["width"] == width and r.get("fit_samples") == n_fit and rate(r) == lr
+                ]
+                if same:
+                    row |= {k: same[0][k] for k in ("psnr", "ssim", "fit_samples", "fit_seconds")}
+                else:
+                    settings = replace(short, samples=n_fit)
+                    fitted = fit_siren(
+                        geometry, data, network=SirenConfig(width=width), settings=settings
+                    )
+                    row |= quality(fitted.function.sample(), truth)
+                    row["fit_samples"] = n_fit
+                    row["fit_seconds"] = fitted.seconds
             print(f"    {row}", flush=True)
             abl[kind].append(row)
             save(results)
@@ -451,6 +466,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-size", type=int, default=None)
     parser.add_argument("--ablation-iterations", type=int, default=None)
     parser.add_argument("--ablation-compiled", action="store_true")
+    parser.add_argument("--ablation-widths", nargs="*", type=int, default=[32, 64, 128, 256, 512])
+    parser.add_argument(
+        "--ablation-samples", nargs="+", type=int, default=[64, 128, 256, 512, 1024]
+    )
+    parser.add_argument("--ablation-lr", type=float, default=1e-3, help="Adam step of the fits")
     parser.add_argument("--capacity-widths", nargs="+", type=int, default=[128])
     parser.add_argument("--capacity-iterations", type=int, default=1500)
     parser.add_argument("--threads", type=int, default=1)
