@@ -302,13 +302,20 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     def rate(row: dict[str, Any]) -> float:
         return float(row.get("learning_rate", 1e-3))  # rows of earlier runs used 1e-3
 
+    def weight(n: int) -> float:
+        # --ablation-scale-lambda keeps lambda * N at the paper's 1e-4 * 256 (R grows about as N)
+        return short.lam * 256 / n if args.ablation_scale_lambda else short.lam
+
+    def same_run(row: dict[str, Any], n: int) -> bool:
+        return rate(row) == lr and float(row.get("lambda", short.lam)) == weight(n)
+
     for kind, values in (("width", args.ablation_widths), ("samples", args.ablation_samples)):
         for value in values:
             width, n = (value, 256) if kind == "width" else (128, value)
             done = [
                 r
                 for r in abl["width"] + abl["samples"]
-                if (r["width"], r["samples"]) == (width, n) and rate(r) == lr
+                if (r["width"], r["samples"]) == (width, n) and same_run(r, n)
             ]
             if done:  # resume a stopped run; the (128, 256) row serves both tables
                 if done[0] not in abl[kind]:
@@ -316,6 +323,7 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
                 continue
             print(f"\n[ablation] width {width} N {n} lr {lr:g}", flush=True)
             row: dict[str, Any] = {"width": width, "samples": n, "learning_rate": lr}
+            row["lambda"] = weight(n)
             row["params"] = count_parameters(Siren(SirenConfig(width=width)))
             row["s_per_iter_eager"] = time_per_iteration(width, n)
             if args.ablation_compiled:
@@ -327,12 +335,12 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
                 same = [
                     r
                     for r in abl["width"] + abl["samples"]
-                    if r["width"] == width and r.get("fit_samples") == n_fit and rate(r) == lr
+                    if r["width"] == width and r.get("fit_samples") == n_fit and same_run(r, n_fit)
                 ]
                 if same:
                     row |= {k: same[0][k] for k in ("psnr", "ssim", "fit_samples", "fit_seconds")}
                 else:
-                    settings = replace(short, samples=n_fit)
+                    settings = replace(short, samples=n_fit, lam=weight(n_fit))
                     fitted = fit_siren(
                         geometry, data, network=SirenConfig(width=width), settings=settings
                     )
@@ -343,16 +351,26 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
             abl[kind].append(row)
             save(results)
     w_rows = [
-        [r["width"], r["params"], r.get("psnr", "-"), r.get("ssim", "-"), PAPER_TABLE2[r["width"]]]
+        [
+            r["width"],
+            r["params"],
+            r.get("learning_rate", 1e-3),
+            r.get("psnr", "-"),
+            r.get("ssim", "-"),
+            PAPER_TABLE2[r["width"]],
+        ]
         for r in abl["width"]
     ]
-    print_table("Table 2 (width, N = 256)", ["width", "params", "PSNR", "SSIM", "paper"], w_rows)
+    print_table(
+        "Table 2 (width, N = 256)", ["width", "params", "lr", "PSNR", "SSIM", "paper"], w_rows
+    )
     n_rows = [
         [
             r["samples"],
             round(r["s_per_iter_eager"], 3),
             round(r.get("s_per_iter_compiled", float("nan")), 3),
             PAPER_TABLE3[r["samples"]],
+            r.get("lambda", 1e-4),
             r.get("psnr", "-"),
             r.get("ssim", "-"),
         ]
@@ -360,7 +378,7 @@ def part_ablation(args: argparse.Namespace, results: dict[str, Any]) -> None:
     ]
     print_table(
         "Table 3 (N, width 128, B = 512)",
-        ["N", "s/iter CPU", "compiled", "paper GPU", "PSNR", "SSIM"],
+        ["N", "s/iter CPU", "compiled", "paper GPU", "lambda", "PSNR", "SSIM"],
         n_rows,
     )
 
@@ -468,9 +486,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-compiled", action="store_true")
     parser.add_argument("--ablation-widths", nargs="*", type=int, default=[32, 64, 128, 256, 512])
     parser.add_argument(
-        "--ablation-samples", nargs="+", type=int, default=[64, 128, 256, 512, 1024]
+        "--ablation-samples", nargs="*", type=int, default=[64, 128, 256, 512, 1024]
     )
     parser.add_argument("--ablation-lr", type=float, default=1e-3, help="Adam step of the fits")
+    parser.add_argument("--ablation-scale-lambda", action="store_true", help="lambda * N fixed")
     parser.add_argument("--capacity-widths", nargs="+", type=int, default=[128])
     parser.add_argument("--capacity-iterations", type=int, default=1500)
     parser.add_argument("--threads", type=int, default=1)
