@@ -40,6 +40,8 @@ PAPER_TABLE_I = {  # eta: (SART psnr, TVR-DART psnr, DALM psnr, SART ssim, TVR-D
 TV_RELATIVE = 0.01  # TV weight relative to mean |A^T y| (the classic pipeline's default)
 SART_SWEEPS = 5
 INIT = ["auto"]  # DALM's init (--init)
+NOISE_SEED = [0]  # seed of the simulated noise (--seed)
+SAMPLING = ["edge"]  # residual sampling of eq. 7 (--sampling)
 TV_ITERATIONS = 100
 
 
@@ -107,13 +109,17 @@ def table_i(n: int, phantoms: list[str], etas: list[float]) -> list[dict]:
     geometry = parallel(n)
     for name in phantoms:
         for eta in etas:
-            sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+            sim = simulate_dataset(lib[name], geometry, noise=eta, seed=NOISE_SEED[0])
             assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
             materials = len(sim.attenuations)
             truth = sim.volume
             base = run_baselines(geometry, sim.data, materials)
             t0 = time.perf_counter()
-            res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
+            res = dalm(
+                sim.data,
+                geometry,
+                DALMParams(materials=materials, init=INIT[0], sampling=SAMPLING[0]),
+            )
             t_dalm = time.perf_counter() - t0
             row: dict[str, Any] = {"phantom": name, "eta": eta, "materials": materials}
             images = {k: v[0] for k, v in base.items()}
@@ -152,7 +158,9 @@ def limited_angle(n: int, name: str, ranges: list[float]) -> list[dict]:
         assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
-        res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
+        res = dalm(
+            sim.data, geometry, DALMParams(materials=materials, init=INIT[0], sampling=SAMPLING[0])
+        )
         seg = {"SART": segment(base["SART"][0], materials), "TV": segment(base["TV"][0], materials)}
         seg["DALM"] = res.alm.rasterize((n, n))
         row: dict[str, Any] = {"phantom": name, "range_deg": [-half, half]}
@@ -174,11 +182,13 @@ def fan_beam(n: int, phantoms: list[str], eta: float) -> list[dict]:
     geometry = default_geometry("fan2d", size=n, angles=30, arc_deg=360.0)
     assert isinstance(geometry, Fan2D)
     for name in phantoms:
-        sim = simulate_dataset(lib[name], geometry, noise=eta, seed=0)
+        sim = simulate_dataset(lib[name], geometry, noise=eta, seed=NOISE_SEED[0])
         assert sim.data is not None and sim.attenuations is not None and sim.labels is not None
         materials = len(sim.attenuations)
         base = run_baselines(geometry, sim.data, materials)
-        res = dalm(sim.data, geometry, DALMParams(materials=materials, init=INIT[0]))
+        res = dalm(
+            sim.data, geometry, DALMParams(materials=materials, init=INIT[0], sampling=SAMPLING[0])
+        )
         images = {k: v[0] for k, v in base.items()}
         images["DALM"] = res.alm.image((n, n))
         row: dict[str, Any] = {"phantom": name, "eta": eta}
@@ -285,6 +295,10 @@ def main() -> None:
     parser.add_argument("--size", type=int, default=None, help="grid size (default 256, quick 128)")
     parser.add_argument("--etas", default=None, help="comma-separated noise levels")
     parser.add_argument("--init", default="auto", help="DALM init (auto, tv_image, tv, fbp)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulated noise")
+    parser.add_argument(
+        "--sampling", default="edge", choices=["edge", "vertex"], help="residual sampling, eq. 7"
+    )
     parser.add_argument("--merge", nargs="+", type=Path, help="merge these result files into --out")
     args = parser.parse_args()
     if args.merge:
@@ -292,6 +306,8 @@ def main() -> None:
         return
     torch.set_num_threads(2)
     INIT[0] = args.init
+    NOISE_SEED[0] = args.seed
+    SAMPLING[0] = args.sampling
     if args.quick:
         n, phantoms, etas = 128, ["two_materials", "three_materials"], [0.0, 0.03]
         ranges, fan_names = [60.0], ["two_materials"]
@@ -328,6 +344,8 @@ def main() -> None:
                 "angles": 30,
                 "quick": args.quick,
                 "init": args.init,
+                "seed": args.seed,
+                "sampling": args.sampling,
                 "table_i": rows,
                 "summary": summary,
                 "limited_angle": limited,

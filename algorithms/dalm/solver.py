@@ -45,6 +45,11 @@ class DALMParams:
     max_step: float = 1.0  # in units of l1: no vertex is sent further than this per iteration
     # init=tv_image/auto: one start per TV weight (x mean|A^T p|), the lowest final energy wins
     tv_weights: tuple[float, ...] = (0.01, 0.003, 0.001)
+    # residual in eq. 7: "edge" integrates it along the interface edges against each vertex's hat
+    # function (Gauss points per edge; the exact first variation of eq. 3's data term), "vertex"
+    # samples it at each interface vertex (the paper's form; noisier: see docs/dalm.md)
+    sampling: str = "edge"
+    edge_points: int = 4
 
 
 @dataclass
@@ -102,6 +107,22 @@ def estimate_attenuations(
     return out
 
 
+def edge_residual_sums(
+    vertices: np.ndarray, edges: np.ndarray, residual: np.ndarray, det: DetectorModel, points: int
+) -> np.ndarray:
+    """Residual summed over angles, averaged along each edge a -> b against the hat functions of
+    its two ends (Gauss-Legendre, ``points`` per edge), shape (E, 2): the Galerkin form of the
+    shape gradient, which sees every detector bin an edge projects onto (a point sample sees
+    two), so bin noise averages out along the interface. A constant residual R gives (R, R)."""
+    nodes, weights = np.polynomial.legendre.leggauss(points)
+    t = 0.5 * (nodes + 1.0)
+    w = 0.5 * weights
+    a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+    pts = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    r = sample_residual_sum(pts.reshape(-1, 2), residual, det).reshape(len(edges), points)
+    return np.stack([2.0 * r @ (w * (1.0 - t)), 2.0 * r @ (w * t)], axis=1)
+
+
 def interface_forces(
     alm: ALM,
     residual_sum_at: np.ndarray,
@@ -109,6 +130,7 @@ def interface_forces(
     lam: float,
     scale: float,
     interface: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    edge_residual: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """Displacements of interface vertices by paper A eq. 7.
 
@@ -121,10 +143,14 @@ def interface_forces(
     junctions). Each edge's push is (mu_l - mu_k) R_v / (|mu_l - mu_k| mu_max) (a diagonal
     preconditioner: the residual becomes a chord-length error in units of the largest
     attenuation) and ``scale`` = 1 / angles averages over angles, so tau and lambda are unit-free.
+    ``edge_residual`` (E, 2) per interface edge end (of ``edge_residual_sums``) replaces the vertex
+    samples ``residual_sum_at``.
     Returns (vertex indices, displacements (K, 2), mean |displacement| before tau)."""
     edges, left, right = interface if interface is not None else alm.interface_edges()
     inner = right >= 0
     edges, left, right = edges[inner], left[inner], right[inner]
+    if edge_residual is not None:
+        edge_residual = edge_residual[inner]
     n_vert = len(alm.vertices)
     if len(edges) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), 0.0
@@ -143,12 +169,17 @@ def interface_forces(
     push = np.zeros((n_vert, 2))
     weight = np.zeros(n_vert)
     tangent = np.zeros((n_vert, 2))
-    for end, sign in ((a, 1.0), (b, -1.0)):
-        np.add.at(push, end, weighted)
+    for column, (end, sign) in enumerate(((a, 1.0), (b, -1.0))):
+        if edge_residual is None:
+            np.add.at(push, end, weighted)
+        else:
+            np.add.at(push, end, weighted * edge_residual[:, column, None])
         np.add.at(weight, end, length)
         np.add.at(tangent, end, sign * unit)
     verts = np.nonzero(weight > 0)[0]
-    data_term = push[verts] / weight[verts, None] * residual_sum_at[verts, None]
+    data_term = push[verts] / weight[verts, None]
+    if edge_residual is None:
+        data_term = data_term * residual_sum_at[verts, None]
     curvature = tangent[verts] / (0.5 * weight[verts, None])
     force = data_term * scale + lam * curvature
     magnitude = float(np.linalg.norm(force, axis=1).mean())
@@ -279,8 +310,12 @@ def _deform(
         estimate = np.tensordot(alm.attenuations, per_label, axes=1)
         residual = data - estimate
         r_sum = np.zeros(len(alm.vertices))
-        movable = np.nonzero(topo.interface & ~topo.boundary)[0]
-        r_sum[movable] = sample_residual_sum(alm.vertices[movable], residual, det)
+        edge_r = None
+        if params.sampling == "edge":
+            edge_r = edge_residual_sums(alm.vertices, edges, residual, det, params.edge_points)
+        else:
+            movable = np.nonzero(topo.interface & ~topo.boundary)[0]
+            r_sum[movable] = sample_residual_sum(alm.vertices[movable], residual, det)
         mu_max = max(float(np.max(np.abs(alm.attenuations))), 1e-12)
         scale = 1.0 / (n_angles * mu_max**2)
         inner = right >= 0
@@ -294,7 +329,7 @@ def _deform(
         step = max(step * 0.5, 1.0 / 16) if rose else min(1.0, step * 1.1)
         previous_energy = energy
         verts, disp, magnitude = interface_forces(
-            alm, r_sum, params.tau * step, lam, 1.0 / n_angles, (edges, left, right)
+            alm, r_sum, params.tau * step, lam, 1.0 / n_angles, (edges, left, right), edge_r
         )
         keep = ~topo.boundary[verts]
         verts, disp = verts[keep], disp[keep]
@@ -373,6 +408,11 @@ def dalm(
     if params.materials < 2:
         raise ValueError(
             f"materials counts the background too and must be >= 2, got {params.materials}"
+        )
+    if params.sampling not in ("vertex", "edge") or params.edge_points < 1:
+        raise ValueError(
+            f"sampling must be 'vertex' or 'edge' with edge_points >= 1, got {params.sampling!r}"
+            f" and {params.edge_points}"
         )
     if not params.tv_weights or any(not (w > 0.0) for w in params.tv_weights):
         raise ValueError(

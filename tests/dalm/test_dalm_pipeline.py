@@ -15,7 +15,7 @@ from algorithms.simulate import simulate_dataset
 from workers.catalog import catalog, get_entry
 from workers.params.dalm import DALMParams
 from workers.pipelines.context import JobContext
-from workers.pipelines.dalm import run
+from workers.pipelines.dalm import run, solver_params
 
 ARTIFACTS = ("segmentation.h5", "mesh.glb", "alm.json", "convergence.json")
 
@@ -50,6 +50,11 @@ def test_dalm_is_in_the_catalogue_with_paper_defaults():
     )
     assert params.iterations == 500 and params.init == "auto" and params.lam == 0.3
     assert params.wedge_lambda is True and params.tv_weights == [0.01, 0.003, 0.001]
+    assert (params.sampling, params.edge_points) == ("edge", 4)
+    assert solver_params(DALMParams(sampling="vertex")).sampling == "vertex"
+    for field, bad in (("sampling", "mid"), ("edge_points", 0), ("edge_points", 17)):
+        with pytest.raises(ValueError):
+            DALMParams.model_validate({field: bad})
     for bad in ([], [0.0], [0.1] * 7, [2.0]):
         with pytest.raises(ValueError):
             DALMParams.model_validate({"tv_weights": bad})

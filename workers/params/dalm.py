@@ -45,6 +45,14 @@ class DALMParams(AlgorithmParams):
             "the lowest final energy (eq. 3) is kept",
         ),
     ] = [0.01, 0.003, 0.001]
+    sampling: Literal["edge", "vertex"] = Field(
+        "edge",
+        description="residual in eq. 7: integrated along interface edges (edge) or sampled at "
+        "vertices (vertex, the paper's form)",
+    )
+    edge_points: Annotated[
+        int, Field(ge=1, le=16, description="sampling=edge: Gauss points per interface edge")
+    ] = 4
     wedge_lambda: bool = Field(
         True, description="limited angle: lambda * (largest angle gap / 30 deg)^2 above 30 deg"
     )

@@ -36,6 +36,8 @@ def solver_params(params: DALMParams) -> SolverParams:
         relabel_every=params.relabel_every,
         wedge_lambda=params.wedge_lambda,
         tv_weights=tuple(params.tv_weights),
+        sampling=params.sampling,
+        edge_points=params.edge_points,
     )
 
 
