@@ -226,7 +226,8 @@ def print_table(title: str, header: list[str], rows: list[list[Any]]) -> None:
 
 def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
     geometry = geometry_for(args.size)
-    fast = replace(PRESETS["fast"], iterations=args.iterations or PRESETS["fast"].iterations)
+    preset = PRESETS[args.preset]
+    fast = replace(preset, iterations=args.iterations or preset.iterations)
     fast = replace(fast, compile=not args.eager)
     table = results.setdefault("table1", {})
     for key in args.phantoms:
@@ -236,7 +237,7 @@ def part_table1(args: argparse.Namespace, results: dict[str, Any]) -> None:
         table[key] = {"rows": rows}
         save(results)
         for lam in args.lambdas:
-            label = f"siren fast lam={lam:g}"
+            label = f"siren {args.preset} lam={lam:g}"
 
             def partial(points: list[dict[str, float]], label: str = label, key: str = key) -> None:
                 table[key][f"partial {label}"] = list(points)
@@ -477,7 +478,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--parts", nargs="+", default=["table1", "ablation"])
     parser.add_argument("--phantoms", nargs="+", default=None, choices=sorted(PHANTOMS))
     parser.add_argument("--size", type=int, default=None)
-    parser.add_argument("--iterations", type=int, default=None, help="override the fast preset")
+    parser.add_argument("--iterations", type=int, default=None, help="override the preset")
+    parser.add_argument(
+        "--preset", default="fast", choices=sorted(PRESETS), help="fit settings of Table 1"
+    )
     parser.add_argument("--eager", action="store_true", help="no torch.compile in Table 1")
     parser.add_argument("--lambdas", nargs="*", type=float, default=[1e-4, LAMBDA, 0.0])
     parser.add_argument("--skip-baselines", action="store_true", help="SIREN rows only")
