@@ -22,6 +22,9 @@ long run that is stopped keeps what it measured).
 - Capacity (``--parts capacity``): the same network fitted straight to the true image (no
   projections, no noise; ``fit_image``), the ceiling of what this network and step budget can
   reach, per ``--capacity-widths``.
+- Objective (``--parts objective``): eq. 6 over every measured ray at the SIREN's own fit, at the
+  truth and at the TV image (both represented by the same network), per case of
+  ``OBJECTIVE_CASES``: whether the objective or the optimiser limits the fit.
 - Times are medians on ``--threads`` torch threads (default 1: on this shared 2-core machine two
   threads oversubscribe); ratios are to SIRT measured in the same run.
 """
@@ -96,6 +99,12 @@ def quality(image: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     return {"psnr": round(psnr(image, truth), 3), "ssim": round(ssim(image, truth), 4)}
 
 
+def tv_rule(geometry: Parallel2D, data: np.ndarray, eta: float = 0.02) -> float:
+    """TV's λ by the recon benchmark's noise rule (the centre of the oracle grid)."""
+    rms = float(np.sqrt(np.mean(data.astype(np.float64) ** 2)))
+    return TV_GAIN * math.sqrt(geometry.num_angles) * eta * rms
+
+
 def run_baselines(
     geometry: Parallel2D,
     data: np.ndarray,
@@ -110,8 +119,7 @@ def run_baselines(
     rows.append(
         {"method": "sirt x100", "seconds": time.perf_counter() - start} | quality(image, truth)
     )
-    rms = float(np.sqrt(np.mean(data.astype(np.float64) ** 2)))
-    rule = TV_GAIN * math.sqrt(geometry.num_angles) * 0.02 * rms
+    rule = tv_rule(geometry, data)
     best: dict[str, Any] | None = None
     for factor in factors:
         start = time.perf_counter()
@@ -398,22 +406,32 @@ def part_compile(args: argparse.Namespace, results: dict[str, Any]) -> None:
 
 
 def fit_image(
-    truth: np.ndarray, width: int, iterations: int, points: int, seed: int = 0
-) -> list[dict[str, float]]:
+    truth: np.ndarray,
+    width: int,
+    iterations: int,
+    points: int,
+    seed: int = 0,
+    image: np.ndarray | None = None,
+    value_scale: float | None = None,
+) -> tuple[Siren, list[dict[str, float]]]:
     """The representation ceiling: the SIREN fitted straight to the true image (no projections).
 
     Pixel centres in (-1, 1)^2, ``points`` random pixels per Adam step at the fast preset's
     learning rate and cosine decay. Fitted without the output ReLU (regression on the zero
     background would otherwise kill its gradient) and scored with it, i.e. as the reconstruction
     network is used. What the network reaches here on noise-free, complete data bounds what the
-    same network and step budget can reach from 30 noisy projections.
+    same network and step budget can reach from 30 noisy projections. ``image`` (default: the
+    truth) is the picture fitted, ``value_scale`` the factor from it to the network's output
+    (default 2 / max); the fitted network and the log (scored against ``truth``) are returned.
     """
+    image = truth if image is None else image
     n = truth.shape[0]
     centres = (np.arange(n) + 0.5) / n * 2.0 - 1.0
     yy, xx = np.meshgrid(centres, centres, indexing="ij")
     coords = torch.as_tensor(np.stack([xx.ravel(), -yy.ravel()], axis=1), dtype=torch.float32)
-    scale = 2.0 / float(np.max(truth))  # targets of order 1, as in the tomographic fit
-    target = torch.as_tensor(truth.ravel() * scale, dtype=torch.float32)
+    # Targets of order 1, as in the tomographic fit.
+    scale = value_scale if value_scale is not None else 2.0 / float(np.max(image))
+    target = torch.as_tensor(image.ravel() * scale, dtype=torch.float32)
     torch.manual_seed(seed)
     model = Siren(SirenConfig(in_features=2, width=width))
     fast = PRESETS["fast"]
@@ -423,7 +441,7 @@ def fit_image(
     def linear(x: torch.Tensor) -> torch.Tensor:
         return model.head(model.body(x)).squeeze(-1)
 
-    def image() -> np.ndarray:
+    def sampled() -> np.ndarray:
         with torch.no_grad():
             values = torch.cat([linear(c) for c in coords.split(65536)])
         return (torch.relu(values) / scale).numpy().reshape(n, n)
@@ -443,9 +461,9 @@ def fit_image(
         optimiser.step()
         if it % 250 == 0 or it == iterations:
             point = {"iteration": it, "seconds": round(time.perf_counter() - start, 1)}
-            points_log.append(point | quality(image(), truth))
+            points_log.append(point | quality(sampled(), truth))
             print(f"    width {width}: {points_log[-1]}", flush=True)
-    return points_log
+    return model, points_log
 
 
 def part_capacity(args: argparse.Namespace, results: dict[str, Any]) -> None:
@@ -457,7 +475,9 @@ def part_capacity(args: argparse.Namespace, results: dict[str, Any]) -> None:
         fitted = material_phantoms()[PHANTOMS[key]].fitted_to(geometry.volume)
         truth = fitted.rasterize(geometry.volume, supersample=4)
         for width in args.capacity_widths:
-            log = fit_image(truth, width, args.capacity_iterations, fast.batch_size * fast.samples)
+            _, log = fit_image(
+                truth, width, args.capacity_iterations, fast.batch_size * fast.samples
+            )
             rows.append(
                 {
                     "phantom": key,
@@ -470,6 +490,94 @@ def part_capacity(args: argparse.Namespace, results: dict[str, Any]) -> None:
                 }
             )
             save(results)
+
+
+# Objective comparison cases (--parts objective): label, overrides of the fast preset.
+OBJECTIVE_CASES: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("eq. 5 (p = 1/2), lambda = 1e-4 (fast default)", {}),
+    ("eq. 5 (p = 1/2), lambda = 3e-5", {"lam": 3e-5}),
+    (
+        "p = 1 + 1024 random lines, lambda = 3e-5",
+        {"regulariser_power": 1.0, "lam": 3e-5, "regulariser_lines": 1024},
+    ),
+)
+
+
+@torch.no_grad()
+def objective_value(
+    model: Siren, rays: Any, target: torch.Tensor, lines: Any, settings: FitSettings
+) -> dict[str, float]:
+    """Eq. 6 over every measured ray (mid-point samples, no mini-batch), with the regulariser
+    lines of ``settings`` represented by a fixed set of ``lines``, weighted as in a fit's step."""
+    points, delta = sample_points(rays, settings.samples)
+    values = model(points)
+    data_term = float(torch.mean((values.sum(dim=1) * delta - target) ** 2))
+    eps, power = settings.regulariser_eps, settings.regulariser_power
+    reg = float(ray_regulariser(values, delta, eps, power).mean())
+    if settings.regulariser_lines:
+        line_points, line_delta = sample_points(lines, settings.samples)
+        line_reg = float(ray_regulariser(model(line_points), line_delta, eps, power).mean())
+        weight = settings.regulariser_lines / (settings.batch_size + settings.regulariser_lines)
+        reg = (1.0 - weight) * reg + weight * line_reg
+    return {"data": data_term, "regulariser": reg, "objective": data_term + settings.lam * reg}
+
+
+def part_objective(args: argparse.Namespace, results: dict[str, Any]) -> None:
+    """Is the fit limited by eq. 6 or by the optimiser? Eq. 6 at the SIREN's own fit against eq. 6
+    at the truth and at the TV image, each represented by the same network (``fit_image``)."""
+    from algorithms.inr.fit import data_value_scale, random_lines
+    from algorithms.inr.rays import domain_half_extent, domain_scale
+
+    geometry = geometry_for(args.size)
+    rows = results.setdefault("objective", [])
+    fast = PRESETS["fast"]
+    for key in args.phantoms:
+        data, truth = simulate(material_phantoms()[PHANTOMS[key]], geometry, 0.02)
+        op = make_projector(geometry)
+        tv_image = tv(op, torch.as_tensor(data), tv_rule(geometry, data), iterations=200)
+        length, value = domain_scale(geometry.volume), data_value_scale(data)
+        rays = make_ray_set(geometry, torch.device("cpu"))
+        target = torch.as_tensor((data.astype(np.float64) / value).ravel(), dtype=torch.float32)
+        half = domain_half_extent(geometry.volume) / length
+        lines = random_lines(8192, half, torch.Generator().manual_seed(1), torch.device("cpu"))
+        references = {}
+        for name, image in (("truth", truth), ("tv", tv_image.image.numpy())):
+            model, log = fit_image(truth, 128, 800, 16384, image=image, value_scale=length / value)
+            references[name] = (model, log[-1])
+        for label, overrides in OBJECTIVE_CASES:
+            settings = replace(
+                fast, iterations=args.objective_iterations, compile=False, **overrides
+            )
+            fitted = fit_siren(geometry, data, settings=settings)
+            row: dict[str, Any] = {"phantom": key, "size": args.size, "case": label}
+            row["settings"] = settings.to_dict()
+            row["fit"] = objective_value(fitted.function.model, rays, target, lines, settings)
+            row["fit"] |= quality(fitted.function.sample(), truth)
+            for name, (model, scored) in references.items():
+                row[name] = objective_value(model, rays, target, lines, settings) | {
+                    "psnr": scored["psnr"],
+                    "ssim": scored["ssim"],
+                }
+            rows.append(row)
+            print(f"    {json.dumps(row)}", flush=True)
+            save(results)
+    print_table(
+        "Eq. 6 at the fit, at the truth and at TV (each a SIREN; lower objective wins)",
+        ["phantom", "case", "fit obj", "fit PSNR", "truth obj", "truth PSNR", "TV obj", "TV PSNR"],
+        [
+            [
+                r["phantom"],
+                r["case"],
+                f"{r['fit']['objective']:.4g}",
+                r["fit"]["psnr"],
+                f"{r['truth']['objective']:.4g}",
+                r["truth"]["psnr"],
+                f"{r['tv']['objective']:.4g}",
+                r["tv"]["psnr"],
+            ]
+            for r in rows
+        ],
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -496,6 +604,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ablation-scale-lambda", action="store_true", help="lambda * N fixed")
     parser.add_argument("--capacity-widths", nargs="+", type=int, default=[128])
     parser.add_argument("--capacity-iterations", type=int, default=1500)
+    parser.add_argument("--objective-iterations", type=int, default=400)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON file to (re)write")
     args = parser.parse_args(argv)
@@ -528,6 +637,8 @@ def main(argv: list[str] | None = None) -> int:
         part_compile(args, results)
     if "capacity" in args.parts:
         part_capacity(args, results)
+    if "objective" in args.parts:
+        part_objective(args, results)
     save(results)
     return 0
 

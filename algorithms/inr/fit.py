@@ -56,12 +56,17 @@ class FitSettings:
     # domain, that enter only the regulariser (0 = the paper's eq. 5 on the measured rays alone,
     # which acts along the few measured directions only). R is averaged over both sets of lines.
     regulariser_lines: int = 0
+    # Exponent p of R_i = δ^(-p) Σ |Δf|^p: 0.5 is the paper's eq. 5 (robust, sparsity-promoting);
+    # 1 is total variation along each ray, whose cost grows with contrast linearly, not as √.
+    regulariser_power: float = 0.5
     compile: bool = False
 
     def __post_init__(self) -> None:
         for name in ("iterations", "batch_size", "samples", "report_every"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 < self.regulariser_power <= 2.0:
+            raise ValueError(f"regulariser_power must be in (0, 2], got {self.regulariser_power}")
         if self.regulariser_lines < 0:
             raise ValueError(f"regulariser_lines must be >= 0, got {self.regulariser_lines}")
         if self.samples < 2 and self.lam > 0:
@@ -182,15 +187,22 @@ class SirenResult:
         return self.seconds / max(1, self.iterations)
 
 
-def ray_regulariser(values: torch.Tensor, delta: torch.Tensor, eps: float) -> torch.Tensor:
-    """R_i = δ^(-1/2) Σ_k sqrt|f(x_{k+1}) - f(x_k)| per ray (eq. 5), shape (B,).
+def ray_regulariser(
+    values: torch.Tensor, delta: torch.Tensor, eps: float, power: float = 0.5
+) -> torch.Tensor:
+    """R_i = δ^(-p) Σ_k |f(x_{k+1}) - f(x_k)|^p per ray, shape (B,); p = 1/2 is eq. 5.
 
-    sqrt(|Δ| + ε) - sqrt(ε) keeps the gradient finite at Δ = 0; rays that miss the box count 0.
+    (|Δ| + ε)^p - ε^p keeps the gradient finite at Δ = 0; rays that miss the box count 0.
     """
     diff = (values[:, 1:] - values[:, :-1]).abs()
-    root = torch.sqrt(diff + eps) - math.sqrt(eps)
-    inv_sqrt_delta = torch.where(delta > 0, delta.clamp_min(1e-30).rsqrt(), torch.zeros_like(delta))
-    return root.sum(dim=1) * inv_sqrt_delta
+    if power == 0.5:
+        root = torch.sqrt(diff + eps) - math.sqrt(eps)
+        scale = delta.clamp_min(1e-30).rsqrt()
+    else:
+        root = (diff + eps) ** power - eps**power
+        scale = delta.clamp_min(1e-30) ** -power
+    scale = torch.where(delta > 0, scale, torch.zeros_like(delta))
+    return root.sum(dim=1) * scale
 
 
 def project(
@@ -260,7 +272,7 @@ def fit_siren(
     optimiser = torch.optim.Adam(model.parameters(), lr=settings.learning_rate)
     schedule = _lr_factor(settings)
     sample_gen = generator if settings.stratified else None
-    lam, eps = settings.lam, settings.regulariser_eps
+    lam, eps, power = settings.lam, settings.regulariser_eps, settings.regulariser_power
 
     def eager_loss(
         origins: torch.Tensor,
@@ -276,10 +288,11 @@ def fit_siren(
         )
         data_term = torch.mean((predicted - measured) ** 2)
         if lam > 0:
-            per_ray = ray_regulariser(values, delta, eps)
+            per_ray = ray_regulariser(values, delta, eps, power)
             if extra:
                 _, extra_values, extra_delta = project(model, RaySet(*extra[:4]), extra[4])
-                per_ray = torch.cat([per_ray, ray_regulariser(extra_values, extra_delta, eps)])
+                extra_reg = ray_regulariser(extra_values, extra_delta, eps, power)
+                per_ray = torch.cat([per_ray, extra_reg])
             reg = per_ray.mean()
             return data_term + lam * reg, data_term, reg
         return data_term, data_term, torch.zeros_like(data_term)

@@ -141,6 +141,22 @@ def test_ray_regulariser_is_eq5_and_has_finite_gradient_at_zero():
     assert torch.all(missed == 0)
 
 
+def test_regulariser_power_one_is_total_variation_along_the_ray():
+    values = torch.tensor([[0.0, 0.2, 0.2, 1.0, 0.5]])
+    delta = torch.tensor([0.1])
+    tv_along = ray_regulariser(values, delta, eps=1e-12, power=1.0)
+    assert tv_along.item() == pytest.approx((0.2 + 0.8 + 0.5) / 0.1, rel=1e-5)
+    # the general power path agrees with eq. 5's square-root path next to p = 1/2
+    near_half = ray_regulariser(values, delta, eps=1e-12, power=0.5 + 1e-7)
+    assert near_half.item() == pytest.approx(ray_regulariser(values, delta, 1e-12).item(), rel=1e-4)
+    # p = 2: squared differences over δ², a smoothness (H¹-like) penalty
+    squared = ray_regulariser(values, delta, eps=1e-12, power=2.0)
+    assert squared.item() == pytest.approx((0.04 + 0.64 + 0.25) / 0.01, rel=1e-4)
+    for bad in (0.0, 2.5):
+        with pytest.raises(ValueError, match="regulariser_power"):
+            FitSettings(regulariser_power=bad)
+
+
 @pytest.mark.parametrize("half", [(1.0, 0.5), (1.0, 1.0, 0.25)])
 def test_random_regulariser_lines_are_chords_of_the_box_in_all_directions(half):
     from algorithms.inr.fit import random_lines

@@ -57,6 +57,11 @@ def test_siren_params_presets_and_bounds():
         SirenParams.model_validate({"samples": 1})
     with pytest.raises(ValidationError):
         SirenParams.model_validate({"layers": 3})
+    assert resolve_settings(SirenParams())[1].regulariser_power == 0.5  # eq. 5
+    assert resolve_settings(SirenParams(regulariser_power=1.0))[1].regulariser_power == 1.0
+    for bad in (0.0, -1.0, 2.5):
+        with pytest.raises(ValidationError):
+            SirenParams.model_validate({"regulariser_power": bad})
     schema = SirenParams.model_json_schema(by_alias=True)
     assert "lambda" in schema["properties"]
 

@@ -46,6 +46,11 @@ class SirenParams(AlgorithmParams):
         description="extra random-direction lines per iteration in the regulariser only "
         "(0: the paper's eq. 5 on the measured rays alone)",
     )
+    regulariser_power: Annotated[float, Field(gt=0.0, le=2.0)] | None = Field(
+        None,
+        description="exponent p of R_i = delta^-p sum |df|^p (0.5: the paper's eq. 5; "
+        "1: total variation along each ray)",
+    )
     omega: Annotated[float, Field(gt=0.0, le=1000.0)] = 30.0
     width: Annotated[int, Field(ge=4, le=2048)] = 128
     depth: Annotated[int, Field(ge=0, le=16, description="hidden width x width layers")] = 3
@@ -59,7 +64,7 @@ class SirenParams(AlgorithmParams):
 ENTRIES = [
     AlgorithmEntry(
         name="siren",
-        version="1.0.0",
+        version="1.1.0",
         summary="Coordinate-network (SIREN) reconstruction with the ray regulariser",
         params=SirenParams,
         pipeline="workers.pipelines.siren:run",

@@ -29,6 +29,7 @@ _OPTIONAL = (
     "lr_schedule",
     "compile",
     "regulariser_lines",
+    "regulariser_power",
 )
 
 
