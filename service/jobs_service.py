@@ -91,7 +91,9 @@ def submit_job(
         raise Problem(
             422, "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5]), errors=errors
         ) from exc
-    params_json = params.model_dump(mode="json")
+    # Stored and echoed under the public names (``lambda``, not the field ``lam``), as in the
+    # catalogue's schema; the worker re-validates them by alias.
+    params_json = params.model_dump(mode="json", by_alias=True)
     _iteration_limits(params_json, settings.max_iterations)
     _check_references(params_json, principal, store)
     dataset = store.get_dataset(body.dataset_id)
