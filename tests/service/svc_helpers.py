@@ -45,17 +45,26 @@ def wait_state(
         time.sleep(0.05)
 
 
+def submit_job(
+    client: TestClient,
+    dataset_id: str,
+    algorithm: str = "sleep",
+    params: dict[str, Any] | None = None,
+    *,
+    headers: dict[str, str] | None = None,
+    **fields: Any,
+) -> dict[str, Any]:
+    """POST /v1/jobs (``fields`` such as ``queue`` or ``webhook_url`` beside the params) and
+    return the job record, asserting the 202."""
+    body = {"dataset_id": dataset_id, "algorithm": algorithm, "params": params or {}} | fields
+    response = client.post("/v1/jobs", json=body, headers=headers or {})
+    assert response.status_code == 202, response.text
+    return dict(response.json())
+
+
 def submit_sleep(
     client: TestClient, dataset_id: str, iterations: int = 1, seconds_per_iteration: float = 0.0
 ) -> dict[str, Any]:
     """Submit the diagnostic ``sleep`` job and return its record (asserting the 202)."""
-    response = client.post(
-        "/v1/jobs",
-        json={
-            "dataset_id": dataset_id,
-            "algorithm": "sleep",
-            "params": {"iterations": iterations, "seconds_per_iteration": seconds_per_iteration},
-        },
-    )
-    assert response.status_code == 202, response.text
-    return dict(response.json())
+    params = {"iterations": iterations, "seconds_per_iteration": seconds_per_iteration}
+    return submit_job(client, dataset_id, "sleep", params)

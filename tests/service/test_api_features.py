@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import submit_sleep, wait_state, write_dx
+from svc_helpers import submit_job, submit_sleep, wait_state, write_dx
 
 from service.auth import hash_key
 from workers.settings import ApiKeySpec, Settings
@@ -122,15 +122,8 @@ def test_webhook_signed_and_retried(settings: Settings, tmp_path: Path) -> None:
         with TestClient(create_app(configured)) as client:
             with open(write_dx(tmp_path / "a.h5"), "rb") as fh:
                 ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}).json()
-            job = client.post(
-                "/v1/jobs",
-                json={
-                    "dataset_id": ds["id"],
-                    "algorithm": "sleep",
-                    "params": {"iterations": 1, "seconds_per_iteration": 0},
-                    "webhook_url": url,
-                },
-            ).json()
+            params = {"iterations": 1, "seconds_per_iteration": 0}
+            job = submit_job(client, ds["id"], "sleep", params, webhook_url=url)
             wait_state(client, job["id"], ("succeeded",))
             import time
 

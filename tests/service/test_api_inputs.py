@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import geometry_2d, wait_state, write_dx
+from svc_helpers import geometry_2d, submit_job, wait_state, write_dx
 
 from workers.settings import Settings
 
@@ -151,16 +151,8 @@ def test_out_of_range_parameter_is_422(client: TestClient, dataset: dict[str, An
 def test_job_echoes_parameters_under_their_public_names(
     client: TestClient, dataset: dict[str, Any]
 ) -> None:
-    response = client.post(
-        "/v1/jobs",
-        json={
-            "dataset_id": dataset["id"],
-            "algorithm": "tv",
-            "params": {"lambda": 0.05, "iterations": 2},
-        },
-    )
-    assert response.status_code == 202, response.text
-    job = wait_state(client, response.json()["id"], ("succeeded", "failed"), timeout=120.0)
+    submitted = submit_job(client, dataset["id"], "tv", {"lambda": 0.05, "iterations": 2})
+    job = wait_state(client, submitted["id"], ("succeeded", "failed"), timeout=120.0)
     assert job["state"] == "succeeded", job.get("error")  # the worker re-validates by alias
     assert job["params"]["lambda"] == 0.05 and "lam" not in job["params"]
     assert job["params"]["iterations"] == 2

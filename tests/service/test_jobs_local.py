@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import wait_state, write_dx
+from svc_helpers import submit_job, wait_state, write_dx
 
 from workers.settings import Settings
 
@@ -44,13 +44,7 @@ def submit(
     headers: Any = None,
     **params: Any,
 ) -> dict[str, Any]:
-    response = client.post(
-        "/v1/jobs",
-        json={"dataset_id": dataset_id, "algorithm": algorithm, "params": params},
-        headers=headers or {},
-    )
-    assert response.status_code == 202, response.text
-    return response.json()
+    return submit_job(client, dataset_id, algorithm, params, headers=headers)
 
 
 def test_api_process_never_imports_torch(tmp_path: Path) -> None:
@@ -260,15 +254,8 @@ def test_queue_routing_by_device_and_request(shared: Any) -> None:
     assert cuda["queue"] == "gpu"
     cpu = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
     assert cpu["queue"] == "cpu"
-    forced = client.post(
-        "/v1/jobs",
-        json={
-            "dataset_id": dataset["id"],
-            "algorithm": "sleep",
-            "params": {"seconds_per_iteration": 0, "iterations": 1},
-            "queue": "gpu",
-        },
-    ).json()
+    params = {"seconds_per_iteration": 0, "iterations": 1}
+    forced = submit_job(client, dataset["id"], "sleep", params, queue="gpu")
     assert forced["queue"] == "gpu"
     hook = client.post(
         "/v1/jobs",
