@@ -142,12 +142,16 @@ def resolve_registration(path_text: str, roots: list[Path]) -> Path:
         raise Problem(
             422, "path must be absolute", errors=[{"field": "path", "message": "not absolute"}]
         )
+    root_reals = [Path(root).resolve() for root in roots]
+    # The roots are checked before existence, so that a path outside them answers 403 whether or
+    # not it exists (no probing of the server's file system).
+    if not any(candidate.resolve().is_relative_to(r) for r in root_reals):
+        raise Problem(403, f"{path_text} is outside the allowed roots")
     try:
         real = candidate.resolve(strict=True)
     except (OSError, RuntimeError):
         raise Problem(404, f"no such file: {path_text}") from None
-    for root in roots:
-        root_real = Path(root).resolve()
+    for root_real in root_reals:
         if real.is_relative_to(root_real):
             if not real.is_file():
                 raise Problem(

@@ -40,35 +40,6 @@ def sniff_format(path: Path) -> str:
     raise InvalidDataset("not an HDF5 (Data Exchange / NXtomo) or .npy file", status=415)
 
 
-def _find_hdf5_data(fh: Any) -> tuple[str, Any, list[float] | None]:
-    """The projection dataset: Data Exchange first, then any NXtomo entry."""
-    if "exchange/data" in fh:
-        theta = fh["exchange/theta"][()].tolist() if "exchange/theta" in fh else None
-        fmt = "dx-spectral" if "exchange/energy_kev" in fh else "data-exchange"
-        return fmt, fh["exchange/data"], theta
-    found: list[tuple[str, Any, list[float] | None]] = []
-
-    def visit(name: str, obj: Any) -> None:
-        if found:
-            return
-        cls = obj.attrs.get("NX_class", b"")
-        cls = cls.decode() if isinstance(cls, bytes) else str(cls)
-        definition = obj.get("definition") if hasattr(obj, "get") else None
-        defn = definition[()] if definition is not None and hasattr(definition, "shape") else b""
-        defn = defn.decode() if isinstance(defn, bytes) else str(defn)
-        if cls == "NXentry" and defn == "NXtomo":
-            data = obj.get("data/data") or obj.get("instrument/detector/data")
-            if data is not None:
-                angles = obj.get("sample/rotation_angle") or obj.get("data/rotation_angle")
-                theta = angles[()].tolist() if angles is not None else None
-                found.append(("nxtomo", data, theta))
-
-    fh.visititems(visit)
-    if found:
-        return found[0]
-    raise InvalidDataset("no projection data: expected /exchange/data or an NXtomo entry")
-
-
 def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -> None:
     elements = 1
     for n in shape:
@@ -176,12 +147,16 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
         fh = h5py.File(path, "r")
     except OSError as exc:
         raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+    from algorithms.io.datasets import DatasetError, projection_dataset
+
     with fh:
         try:
-            _, dset, _ = _find_hdf5_data(fh)
+            dset = projection_dataset(fh)
             _check_dims(dset.shape, max_elements, max_dimension)
             if dset.dtype.kind not in "fiu":
                 raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
             _check_finite(dset)
+        except DatasetError as exc:
+            raise InvalidDataset(str(exc)) from exc
         except (OSError, KeyError, RuntimeError) as exc:
             raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc

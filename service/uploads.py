@@ -145,6 +145,7 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     state: dict[str, Any] = {"name": None, "filename": None, "header": b"", "value": b"", "buf": []}
     headers: dict[bytes, bytes] = {}
     seen_file = False
+    names_seen: set[str] = set()
     pending: list[Buffer] = []
 
     def on_part_begin() -> None:
@@ -164,6 +165,13 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     def on_headers_finished() -> None:
         _, disp = parse_options_header(headers.get(b"content-disposition", b""))
         state["name"] = disp.get(b"name", b"").decode("utf-8", "replace")
+        if state["name"] and state["name"] in names_seen:  # e.g. two files: which one was meant is unknowable
+            raise Problem(
+                422,
+                f"form field {state['name']!r} given more than once",
+                errors=[{"field": state["name"], "message": "given more than once"}],
+            )
+        names_seen.add(state["name"])
         filename = disp.get(b"filename")
         state["filename"] = filename.decode("utf-8", "replace") if filename is not None else None
 

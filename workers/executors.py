@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import os
 import threading
+import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Protocol
@@ -13,6 +15,25 @@ from workers.settings import Settings
 from workers.store import Store
 
 log = logging.getLogger(__name__)
+
+PARENT_POLL_S = 1.0
+
+
+def exit_when_orphaned(parent_pid: int) -> None:
+    """Pool-process initializer: exit at once when the server process that spawned it is gone.
+
+    A SIGKILLed server cannot stop its pool; an orphan would go on renewing its job's lease, so
+    the next server could neither re-run the job nor trust the output folder. Exiting lets the
+    lease lapse and the next server's supervisor requeue the job (one run at a time).
+    """
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if os.getppid() != parent_pid:
+                os._exit(70)  # no cleanup: the job store and the lease are the record
+
+    threading.Thread(target=watch, daemon=True, name="tomoseg-orphan-watch").start()
 
 
 class Executor(Protocol):
@@ -51,6 +72,8 @@ class LocalExecutor:
         return ProcessPoolExecutor(
             max_workers=self.settings.local_workers,
             mp_context=multiprocessing.get_context("spawn"),
+            initializer=exit_when_orphaned,
+            initargs=(os.getpid(),),
         )
 
     def submit(self, job_id: str, queue: str = "cpu") -> None:
@@ -107,12 +130,21 @@ class LocalExecutor:
     def shutdown(self) -> None:
         with self._lock:
             self._closed = True
-        # A running job is abandoned: the store requeues it when the server starts again.
+            inflight = list(self._inflight.values())
+        # A running job is abandoned; once its process is gone it goes back to the queue, so the
+        # next start runs it at once instead of waiting for its lease to lapse.
         processes = list((getattr(self._pool, "_processes", None) or {}).values())
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
             if proc.is_alive():
                 proc.terminate()
+        for proc in processes:
+            proc.join(timeout=5.0)
+        if any(proc.is_alive() for proc in processes):
+            return  # still writing: leave its job to the lease check of the next start
+        store = Store(self.settings.store_url)
+        for job_id in inflight:
+            store.requeue(job_id, "server stopped", only_expired=False)
 
 
 class CeleryExecutor:

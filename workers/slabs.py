@@ -20,6 +20,21 @@ def split_rows(rows: int, slab_rows: int) -> list[tuple[int, int]]:
     return [(edges[i], edges[i + 1]) for i in range(count)]
 
 
+def _describe_whole(attrs: dict[str, Any], slices: int, ordered: list[JobRow]) -> None:
+    """Turn the first slab's ``geometry`` and ``rows`` attributes into the whole volume's."""
+    lo, hi = ordered[0].rows_lo or 0, ordered[-1].rows_hi
+    if "file:geometry" in attrs:
+        geometry = json.loads(attrs["file:geometry"])
+        if isinstance(geometry.get("detector"), dict) and hi is not None:
+            geometry["detector"]["rows"] = hi - lo
+        if isinstance(geometry.get("volume"), dict) and geometry["volume"].get("shape"):
+            geometry["volume"]["shape"] = [slices, *geometry["volume"]["shape"][1:]]
+        attrs["file:geometry"] = json.dumps(geometry)
+    if "file:rows" in attrs:
+        # The slabs cover every detector row: report what a one-piece run reports (no slab).
+        attrs["file:rows"] = json.dumps(None)
+
+
 def assemble(storage: Storage, parent_id: str, children: list[JobRow]) -> dict[str, Any]:
     """Stack each slab's ``volume.h5`` along z into the parent's ``volume.h5`` (atomic)."""
     import h5py
@@ -42,6 +57,7 @@ def assemble(storage: Storage, parent_id: str, children: list[JobRow]) -> dict[s
                 first_attrs.update({f"file:{k}": fh.attrs[k] for k in fh.attrs})
     if pieces:
         volume = np.concatenate(pieces, axis=0)
+        _describe_whole(first_attrs, volume.shape[0], ordered)
         with atomic_path(final) as tmp:
             with h5py.File(tmp, "w") as fh:
                 dset = fh.create_dataset("volume", data=volume)

@@ -33,10 +33,16 @@ def prune_expired(store: Store, storage: Storage) -> int:
 
 
 def recover_on_start(store: Store, executor: Executor) -> int:
-    """After a restart of a local deployment no job can still be running: queue them all again."""
+    """After a restart of a local deployment: queue again the jobs whose worker is gone.
+
+    A job whose lease has lapsed is requeued now. One whose lease is still live may belong to a
+    pool process of a killed server that has not noticed yet (it exits within a second, see
+    ``exit_when_orphaned``); the supervisor requeues it when that lease lapses, so a job never
+    runs twice at once.
+    """
     count = 0
     for row in store.jobs_in_states(("running", "cancelling")):
-        store.requeue(row.id, "server restarted", only_expired=False)
+        store.requeue(row.id, "server restarted")
     for row in store.jobs_in_states(("queued",)):
         if row.slabs_total == 0:
             executor.submit(row.id, row.queue)

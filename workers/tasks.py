@@ -167,7 +167,11 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         ctx = JobContext(
             dataset_path=Path(dataset.path) if dataset else Path(),
             outdir=outdir,
-            geometry=row.geometry,
+            # The job's own geometry overrides the one given with the dataset (upload or
+            # registration), which overrides the file's /tomoseg/geometry.
+            geometry=row.geometry
+            if row.geometry is not None
+            else (dataset.geometry if dataset else None),
             progress=progress,
             resolve_reference=_resolver(store, storage),
             rows=(row.rows_lo, row.rows_hi)

@@ -162,6 +162,19 @@ def _nx_get(entry: h5py.Group, key: str, overrides: dict[str, str] | None) -> An
     )
 
 
+def projection_dataset(f: h5py.File) -> h5py.Dataset:
+    """The HDF5 dataset of the projections (raw frames included), found as ``load_dataset`` does."""
+    if "exchange/data" in f:
+        data = f["exchange/data"]
+        if not isinstance(data, h5py.Dataset):
+            raise DatasetError("/exchange/data is not a dataset")
+        return data
+    entry = _find_nxtomo_entry(f)
+    if entry is None:
+        raise DatasetError("no projection data: expected /exchange/data or an NXtomo entry")
+    return _nx_get(entry, "data", None)
+
+
 def _open_source(path: Path, nxtomo_paths: dict[str, str] | None = None) -> _Source:
     if not path.exists():
         raise DatasetError(f"{path} does not exist")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import socket
 import subprocess
 import sys
@@ -94,6 +95,10 @@ def test_parallel3d_fbp_split_in_slabs_matches_one_piece(server: tuple[str, Path
     load_pipeline(entry)(JobContext(dataset_path=data, outdir=root / "whole"), entry.params())
     with h5py.File(root / "slabbed.h5") as a, h5py.File(root / "whole" / "volume.h5") as b:
         slabbed, whole = a["volume"][()], b["volume"][()]
+        # The assembled file describes the whole volume, as the one-piece run does.
+        for key in ("geometry", "rows"):
+            assert json.loads(a.attrs[key]) == json.loads(b.attrs[key]), key
+        np.testing.assert_array_equal(a.attrs["voxel_size"], b.attrs["voxel_size"])
     assert slabbed.shape == whole.shape == (16, 16, 16)
     np.testing.assert_allclose(slabbed, whole, atol=1e-5 * float(np.abs(whole).max()))
 
@@ -146,3 +151,74 @@ def _wait_offset(client: Client, url: str, expected: int) -> int:
             break
         time.sleep(0.1)
     return offset
+
+
+def test_sigkilled_server_runs_its_job_once_after_restart(tmp_path: Path) -> None:
+    """SIGKILL of the API process alone: its pool process exits, the restarted server re-runs the
+    job once its lease lapses, and no two runs of the job ever overlap."""
+    import os
+    import signal
+    import time
+
+    env = service_env(tmp_path / "data", f"sqlite:///{tmp_path / 'store.db'}", None)
+    port = free_port()
+    base = f"http://127.0.0.1:{port}"
+    first = start_api(env, port, tmp_path / "serve1.log")
+    try:
+        with Client(base) as client:
+            ds = client.upload(write_scan(tmp_path / "scan.h5"))
+            params = {"iterations": 12, "seconds_per_iteration": 0.25}
+            job = client.submit(ds["id"], "sleep", params)
+            deadline = time.monotonic() + 60
+            while client.job(job["id"])["progress"].get("fraction", 0) < 0.2:
+                assert time.monotonic() < deadline, "the job never got going"
+                time.sleep(0.1)
+            owner_pid = _lease_pid(tmp_path / "store.db", job["id"])
+        os.kill(first.pid, signal.SIGKILL)  # the server only, not its process group
+        first.popen.wait(timeout=10)  # type: ignore[union-attr]
+        deadline = time.monotonic() + 10
+        while _alive(owner_pid):
+            assert time.monotonic() < deadline, "the orphaned pool process kept running"
+            time.sleep(0.1)
+    finally:
+        first.kill_group()
+    second = start_api(env, port, tmp_path / "serve2.log")
+    try:
+        with Client(base) as client:
+            done = client.wait(job["id"], timeout=90, poll=0.2)
+            assert done["state"] == "succeeded", done
+            assert done["attempts"] == 2
+            events = client.http.get(f"/v1/jobs/{job['id']}/events")
+        fractions = [
+            json.loads(line[5:])["fraction"]
+            for line in events.text.splitlines()
+            if line.startswith("data:") and '"fraction"' in line
+        ]
+        restart = next(i for i, f in enumerate(fractions) if f < max(fractions[: i + 1]))
+        # After the re-run started, progress only grows: one run at a time.
+        assert fractions[restart:] == sorted(fractions[restart:])
+    finally:
+        second.stop()
+
+
+def write_scan(path: Path) -> Path:
+    with h5py.File(path, "w") as fh:
+        fh["exchange/data"] = np.random.default_rng(0).random((8, 1, 16), dtype=np.float32)
+        fh["exchange/theta"] = np.linspace(0, 180, 8, endpoint=False)
+    return path
+
+
+def _lease_pid(db: Path, job_id: str) -> int:
+    import sqlite3
+
+    with sqlite3.connect(db) as conn:
+        (owner,) = conn.execute("select lease_owner from jobs where id = ?", (job_id,)).fetchone()
+    return int(owner.split(":")[1])
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False

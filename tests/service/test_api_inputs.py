@@ -283,3 +283,53 @@ def test_malformed_multipart_is_400(client: TestClient, settings: Settings) -> N
     )
     assert_problem(response, 400, "malformed multipart")
     assert_nothing_stored(client, settings)
+
+
+def test_two_file_parts_are_422_and_nothing_stored(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    first, second = write_dx(tmp_path / "a.h5"), write_dx(tmp_path / "b.h5", seed=1)
+    with open(first, "rb") as fa, open(second, "rb") as fb:
+        response = client.post(
+            "/v1/datasets", files=[("file", ("a.h5", fa)), ("file", ("b.h5", fb))]
+        )
+    body = assert_problem(response, 422, "given more than once")
+    assert body["errors"][0]["field"] == "file"
+    assert_nothing_stored(client, settings)
+
+
+def test_registration_outside_the_roots_is_403_whether_or_not_it_exists(
+    client: TestClient, tmp_path: Path
+) -> None:
+    (tmp_path / "shared").mkdir()
+    existing = write_dx(tmp_path / "outside.h5")
+    for path in (existing, tmp_path / "no_such_file.h5"):
+        assert_problem(client.post("/v1/datasets", json={"path": str(path)}), 403, "outside")
+    missing_inside = tmp_path / "shared" / "no_such_file.h5"
+    assert_problem(client.post("/v1/datasets", json={"path": str(missing_inside)}), 404)
+
+
+@pytest.mark.parametrize("layout", ["subentry_definition", "nx_class_nxtomo"])
+def test_nxtomo_entries_the_reader_accepts_upload(
+    client: TestClient, tmp_path: Path, layout: str
+) -> None:
+    """Every NXtomo layout that load_dataset reads is accepted by the upload check too."""
+    path = tmp_path / f"{layout}.h5"
+    frames = np.concatenate(
+        [np.zeros((1, 1, 16)), np.full((1, 1, 16), 1000.0), np.full((8, 1, 16), 500.0)]
+    ).astype(np.float32)
+    with h5py.File(path, "w") as fh:
+        entry = fh.create_group("entry")
+        entry.attrs["NX_class"] = "NXentry"
+        tomo = entry.create_group("tomo")
+        if layout == "subentry_definition":
+            tomo.attrs["NX_class"] = "NXsubentry"
+            tomo["definition"] = "NXtomo"
+        else:
+            tomo.attrs["NX_class"] = "NXtomo"
+        tomo["data/data"] = frames
+        tomo["sample/rotation_angle"] = np.concatenate([[0.0, 0.0], np.arange(8) * 22.5])
+        tomo["instrument/detector/image_key"] = np.array([2, 1] + [0] * 8)
+    response = upload(client, path)
+    assert response.status_code == 201, response.text
+    assert response.json()["shape"] == [8, 16]

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import submit_job, wait_state, write_dx
+from svc_helpers import geometry_2d, submit_job, wait_state, write_dx
 
 from workers.settings import Settings
 
@@ -268,3 +268,40 @@ def test_queue_routing_by_device_and_request(shared: Any) -> None:
     assert hook.status_code == 422 and "WEBHOOK_SECRET" in hook.json()["detail"]
     for job in (cuda, cpu, forced):
         wait_state(client, job["id"], ("succeeded", "failed"))
+
+
+def test_geometry_given_with_the_dataset_reaches_its_jobs(shared: Any, tmp_path: Path) -> None:
+    """A geometry uploaded with a dataset is what its jobs use (unless the job overrides it)."""
+    import json
+
+    import h5py
+    import numpy as np
+
+    client, _, _ = shared
+    geometry = geometry_2d(angles=8, det=16) | {"volume": {"shape": [10, 12], "voxel_size": 1.5}}
+    npy = tmp_path / "sino.npy"
+    np.save(npy, np.random.default_rng(1).random((8, 16), dtype=np.float32))
+    with open(npy, "rb") as fh:
+        response = client.post(
+            "/v1/datasets",
+            files={"file": ("sino.npy", fh)},
+            data={"geometry": json.dumps(geometry)},
+        )
+    assert response.status_code == 201, response.text
+    dataset = response.json()
+    job = submit_job(client, dataset["id"], "fbp")
+    done = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
+    assert done["state"] == "succeeded", done.get("error")
+    path = tmp_path / "volume.h5"
+    path.write_bytes(client.get(f"/v1/jobs/{job['id']}/artifacts/volume.h5").content)
+    with h5py.File(path) as fh:
+        assert fh["volume"].shape == (10, 12)
+        np.testing.assert_allclose(fh.attrs["voxel_size"], [1.5, 1.5])
+    # The job's own geometry still wins over the dataset's.
+    override = geometry | {"volume": {"shape": [6, 6], "voxel_size": 2.0}}
+    job = submit_job(client, dataset["id"], "fbp", geometry=override)
+    done = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
+    assert done["state"] == "succeeded", done.get("error")
+    path.write_bytes(client.get(f"/v1/jobs/{job['id']}/artifacts/volume.h5").content)
+    with h5py.File(path) as fh:
+        assert fh["volume"].shape == (6, 6)
