@@ -165,7 +165,9 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
     def on_headers_finished() -> None:
         _, disp = parse_options_header(headers.get(b"content-disposition", b""))
         state["name"] = disp.get(b"name", b"").decode("utf-8", "replace")
-        if state["name"] and state["name"] in names_seen:  # e.g. two files: which one was meant is unknowable
+        if (
+            state["name"] and state["name"] in names_seen
+        ):  # e.g. two files: which one was meant is unknowable
             raise Problem(
                 422,
                 f"form field {state['name']!r} given more than once",
