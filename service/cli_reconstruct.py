@@ -248,9 +248,12 @@ def main(args: argparse.Namespace) -> int:
     from algorithms.io.datasets import DatasetError, inspect_dataset
 
     try:
-        inspect_dataset(args.file, geometry=geometry)
+        info = inspect_dataset(args.file, geometry=geometry)
     except DatasetError as exc:
         return _fail(str(exc))
+    mismatch = entry.mismatch(info["kind"], info["geometry"]["type"])
+    if mismatch is not None:
+        return _fail(f"{mismatch[1]} ({args.file.name})")
     from workers.pipelines.context import JobCancelled, JobContext
 
     def resolve(ref: str) -> Path:

@@ -103,12 +103,23 @@ def submit_job(
             f"no dataset {body.dataset_id!r}",
             errors=[{"field": "dataset_id", "message": "not found"}],
         )
-    is_spectral = dataset.shape.get("kind") == "spectral"
-    if (entry.input_kind == "spectral") != is_spectral:
+    effective = body.geometry if isinstance(body.geometry, dict) else (dataset.geometry or {})
+    mismatch = entry.mismatch(
+        str(dataset.shape.get("kind", "projections")), str(effective.get("type", ""))
+    )
+    if mismatch is not None:
+        field, message = mismatch
         raise Problem(
             422,
-            f"{entry.name} needs {entry.input_kind} data; dataset {dataset.id} holds {dataset.shape.get('kind')}",
-            errors=[{"field": "dataset_id", "message": "wrong kind of data"}],
+            f"{message} (dataset {dataset.id})",
+            errors=[
+                {
+                    "field": "geometry"
+                    if field == "geometry" and body.geometry is not None
+                    else "dataset_id",
+                    "message": message,
+                }
+            ],
         )
     geometry = body.geometry
     if geometry is not None:

@@ -43,6 +43,7 @@ class AlgorithmPublic(BaseModel):
     input_kind: str
     queue: str
     slab_separable: bool
+    geometry_types: list[str]
     params_schema: dict[str, Any]
 
 

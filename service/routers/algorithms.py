@@ -22,6 +22,7 @@ def _public(entry: AlgorithmEntry) -> AlgorithmPublic:
         input_kind=entry.input_kind,
         queue=entry.queue,
         slab_separable=entry.slab_separable,
+        geometry_types=list(entry.geometry_types),
         params_schema=entry.params.model_json_schema(),
     )
 

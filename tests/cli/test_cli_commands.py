@@ -90,6 +90,7 @@ def test_reconstruct_end_to_end_quiet_when_piped(dataset: Path, tmp_path: Path, 
         (["--algorithm", "sirt", "--param", "novalue"], "KEY=VALUE"),
         (["--algorithm", "fbp", "--param", "filter=box"], "filter"),
         (["--algorithm", "fbp", "--rows", "5"], "START:STOP"),
+        (["--algorithm", "shape3d"], "accepts parallel3d, cone3d geometries, not parallel2d"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(
@@ -173,3 +174,13 @@ def test_simulate_defaults_to_parallel3d_for_3d_phantoms(
     with h5py.File(out) as f:
         assert json.loads(f["tomoseg/geometry"][()])["type"] == "parallel3d"
         assert f["exchange/data"].shape == (4, 12, 12)
+
+
+def test_projection_algorithm_on_spectral_data_exits_2(tmp_path: Path, capsys) -> None:
+    data = tmp_path / "bag.h5"
+    argv = ["simulate", "spectral-test", "-o", str(data), "--size", "16", "--angles", "6"]
+    assert _run(argv, capsys)[0] == 0
+    code, _, err = _run(
+        ["reconstruct", str(data), "--algorithm", "sirt", "-o", str(tmp_path / "o")], capsys
+    )
+    assert code == 2 and "sirt needs projections data, not spectral data" in err

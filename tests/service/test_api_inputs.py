@@ -333,3 +333,28 @@ def test_nxtomo_entries_the_reader_accepts_upload(
     response = upload(client, path)
     assert response.status_code == 201, response.text
     assert response.json()["shape"] == [8, 16]
+
+
+def test_data_the_algorithm_cannot_use_is_422_at_submission(
+    client: TestClient, dataset: dict[str, Any]
+) -> None:
+    response = client.post(
+        "/v1/jobs", json={"dataset_id": dataset["id"], "algorithm": "shape3d", "params": {}}
+    )
+    body = assert_problem(response, 422, "accepts parallel3d, cone3d geometries, not parallel2d")
+    assert body["errors"][0]["field"] == "dataset_id"
+    assert client.get("/v1/jobs").json()["items"] == []
+
+
+def test_geometry_override_the_algorithm_cannot_use_names_geometry(
+    client: TestClient, tmp_path: Path
+) -> None:
+    path = write_dx(tmp_path / "vol.h5", shape=(8, 4, 16))
+    geometry = geometry_2d() | {"type": "parallel3d", "detector": {"rows": 4, "cols": 16}}
+    ds = upload(client, path, geometry=geometry)
+    assert ds.status_code == 201, ds.text
+    dalm = {"dataset_id": ds.json()["id"], "algorithm": "dalm", "params": {}}
+    assert_problem(client.post("/v1/jobs", json=dalm), 422, "accepts parallel2d, fan2d")
+    catalogue = {a["name"]: a for a in client.get("/v1/algorithms").json()["items"]}
+    assert catalogue["dalm"]["geometry_types"] == ["parallel2d", "fan2d"]
+    assert catalogue["fbp"]["geometry_types"] == ["parallel2d", "fan2d", "parallel3d", "cone3d"]

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict
 
 InputKind = Literal["projections", "spectral"]
 Queue = Literal["cpu", "gpu"]
+ALL_GEOMETRIES = ("parallel2d", "fan2d", "parallel3d", "cone3d")
 
 
 class AlgorithmParams(BaseModel):
@@ -36,3 +37,16 @@ class AlgorithmEntry:
     queue: Queue = "cpu"
     # True when a parallel3d job can be split into slabs of detector rows (FBP, SIRT, CGLS, TV).
     slab_separable: bool = False
+    # The geometry types (contract v1 ``type``) the pipeline accepts; checked before a job runs.
+    geometry_types: tuple[str, ...] = ALL_GEOMETRIES
+
+    def mismatch(self, kind: str, geometry_type: str) -> tuple[str, str] | None:
+        """Why data of ``kind`` with a ``geometry_type`` geometry cannot run: (field, message)."""
+        if (self.input_kind == "spectral") != (kind == "spectral"):
+            return "dataset_id", f"{self.name} needs {self.input_kind} data, not {kind} data"
+        if geometry_type not in self.geometry_types:
+            return "geometry", (
+                f"{self.name} accepts {', '.join(self.geometry_types)} geometries, "
+                f"not {geometry_type}"
+            )
+        return None

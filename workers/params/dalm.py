@@ -66,5 +66,6 @@ ENTRIES = [
         params=DALMParams,
         pipeline="workers.pipelines.dalm:run",
         queue="cpu",
+        geometry_types=("parallel2d", "fan2d"),
     )
 ]

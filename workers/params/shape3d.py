@@ -172,5 +172,6 @@ ENTRIES = [
         params=Shape3DParams,
         pipeline="workers.pipelines.shape3d:run",
         queue="cpu",
+        geometry_types=("parallel3d", "cone3d"),
     )
 ]

@@ -119,6 +119,9 @@ class SpectralParams(_Reconstruction):
     maps: bool = Field(False, description="also write per-pixel rho_e and Zeff maps")
 
 
+# parallel3d data are reconstructed at one detector row (parameter ``row``); cone3d is not offered.
+SPECTRAL_GEOMETRIES = ("parallel2d", "fan2d", "parallel3d")
+
 ENTRIES = [
     AlgorithmEntry(
         name="spectral",
@@ -127,6 +130,7 @@ ENTRIES = [
         params=SpectralParams,
         pipeline=PIPELINE,
         input_kind="spectral",
+        geometry_types=SPECTRAL_GEOMETRIES,
     ),
     AlgorithmEntry(
         name="spectral-calibrate",
@@ -135,5 +139,6 @@ ENTRIES = [
         params=SpectralCalibrateParams,
         pipeline=PIPELINE,
         input_kind="spectral",
+        geometry_types=SPECTRAL_GEOMETRIES,
     ),
 ]
