@@ -64,20 +64,28 @@ def problem_response(
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 
 
-def _loc(loc: tuple[Any, ...] | list[Any]) -> str:
-    parts = [str(p) for p in loc if p not in ("body", "query", "path", "header")]
-    return ".".join(parts) or "body"
+SOURCES = ("body", "query", "path", "header", "cookie")
 
 
-def validation_errors(errors: Sequence[Any], prefix: str = "") -> list[dict[str, str]]:
-    """pydantic errors as ``{"field", "message"}`` (fields as dotted paths)."""
-    out = []
-    for err in errors:
-        field = _loc(err.get("loc", ()))
-        out.append(
-            {"field": f"{prefix}{field}" if prefix else field, "message": str(err.get("msg", ""))}
-        )
-    return out
+def _loc(loc: tuple[Any, ...] | list[Any], prefix: str, request_source: bool) -> str:
+    parts = [str(p) for p in loc]
+    if request_source and parts and parts[0] in SOURCES:
+        parts = parts[1:]  # FastAPI's leading "body"/"query"/...: not a field of the request
+    field = prefix + ".".join(parts)
+    return field.rstrip(".") or "body"  # a whole-object error: the object's own name
+
+
+def validation_errors(
+    errors: Sequence[Any], prefix: str = "", request_source: bool = False
+) -> list[dict[str, str]]:
+    """pydantic errors as ``{"field", "message"}`` (fields as dotted paths under ``prefix``)."""
+    return [
+        {
+            "field": _loc(err.get("loc", ()), prefix, request_source),
+            "message": str(err.get("msg", "")),
+        }
+        for err in errors
+    ]
 
 
 def install(app: FastAPI) -> None:
@@ -91,9 +99,14 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        errors = validation_errors(list(exc.errors()))
+        raw = list(exc.errors())
+        if any(err.get("type") == "json_invalid" for err in raw):
+            return problem_response(400, "the request body is not valid JSON", request)
+        errors = validation_errors(raw, request_source=True)
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
-        return problem_response(422, detail, request, errors=errors)
+        # A malformed header (e.g. an over-long Idempotency-Key) is a bad request, not bad data.
+        status = 400 if raw and all(err.get("loc", ("",))[0] == "header" for err in raw) else 422
+        return problem_response(status, detail, request, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:

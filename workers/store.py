@@ -328,6 +328,14 @@ class Store:
             )
             return int(s.scalar(q) or 0)
 
+    def count_active_on_dataset(self, dataset_id: str) -> int:
+        """Jobs (slab children included) still queued or running on ``dataset_id``."""
+        with self.session() as s:
+            q = select(func.count()).where(
+                JobRow.dataset_id == dataset_id, JobRow.state.in_(ACTIVE_STATES)
+            )
+            return int(s.scalar(q) or 0)
+
     def counts_by_state(self) -> dict[str, int]:
         with self.session() as s:
             q = (

@@ -63,6 +63,16 @@ def _voxel_size_from(geometry_json: Mapping[str, Any] | None, ndim: int) -> list
     return [float(vs)] * ndim
 
 
+PLAIN_TEXT_ATTRS = ("units", "algorithm", "algorithm_version")
+
+
+def _attr_value(key: str, value: Any) -> str:
+    """Attributes are JSON text, except the plain-text names (``algorithm``, ...) in every file."""
+    if key in PLAIN_TEXT_ATTRS and isinstance(value, str):
+        return value
+    return json.dumps(to_json_safe(value))
+
+
 def write_volume(
     path: PathLike,
     volume: Any,
@@ -95,7 +105,7 @@ def write_volume(
         f.attrs["params"] = json.dumps(to_json_safe(dict(params or {})))
         f.attrs["geometry"] = json.dumps(to_json_safe(geo))
         for key, value in (extra_attrs or {}).items():
-            f.attrs[key] = json.dumps(to_json_safe(value))
+            f.attrs[key] = _attr_value(key, value)
     return final
 
 
@@ -107,7 +117,7 @@ def read_volume(path: PathLike) -> tuple[np.ndarray, dict[str, Any]]:
         for key, value in f.attrs.items():
             if isinstance(value, bytes):
                 value = value.decode()
-            if isinstance(value, str) and key not in ("units", "algorithm", "algorithm_version"):
+            if isinstance(value, str) and key not in PLAIN_TEXT_ATTRS:
                 try:
                     value = json.loads(value)
                 except json.JSONDecodeError:
@@ -148,7 +158,7 @@ def write_segmentation(
             f.attrs["voxel_size"] = np.asarray(_voxel_size_from(geometry_json, lab.ndim))
             f.attrs["units"] = str(geometry_json.get("units", "mm"))
         for key, value in (extra_attrs or {}).items():
-            f.attrs[key] = json.dumps(to_json_safe(value))
+            f.attrs[key] = _attr_value(key, value)
     return final
 
 

@@ -60,6 +60,8 @@ async def create_dataset(
         try:
             body = DatasetRegister.model_validate_json(await request.body())
         except ValidationError as exc:
+            if any(err.get("type") == "json_invalid" for err in exc.errors()):
+                raise Problem(400, "the request body is not valid JSON") from exc
             errors = validation_errors(list(exc.errors()))
             raise Problem(
                 422, "; ".join(f"{e['field']}: {e['message']}" for e in errors), errors=errors
@@ -158,6 +160,12 @@ def delete_dataset(
     dataset_id: str, principal: Submitter, store: StoreDep, storage: StorageDep
 ) -> Response:
     row = _owned(store, dataset_id, principal)
+    active = store.count_active_on_dataset(dataset_id)
+    if active:
+        raise Problem(
+            409,
+            f"dataset {dataset_id} is used by {active} queued or running job(s); cancel them first",
+        )
     store.delete_dataset(dataset_id)
     if not row.registered:  # type: ignore[attr-defined]
         storage.remove_dataset(dataset_id)

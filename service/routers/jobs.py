@@ -9,8 +9,9 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Request, Response
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 
+from service.artifact_response import ArtifactResponse
 from service.auth import Principal, Reader, Submitter
 from service.deps import ExecutorDep, StorageDep, StoreDep
 from service.errors import Problem
@@ -176,9 +177,10 @@ def list_artifacts(
     )
 
 
-@router.get(
+@router.api_route(
     "/{job_id}/artifacts/{name}",
-    response_class=FileResponse,
+    methods=["GET", "HEAD"],
+    response_class=ArtifactResponse,
     responses={
         200: {"content": {"application/octet-stream": {}}},
         206: {"description": "partial content (Range)"},
@@ -186,12 +188,12 @@ def list_artifacts(
 )
 def get_artifact(
     job_id: str, name: str, principal: Reader, store: StoreDep, storage: StorageDep
-) -> FileResponse:
-    """One artifact; HTTP Range requests are answered with 206."""
+) -> ArtifactResponse:
+    """One artifact (GET or HEAD); HTTP Range requests are answered with 206."""
     row = _owned(store, job_id, principal)
     path = storage.artifact_path(job_id, name) if row.state == "succeeded" else None
     if path is None:
         raise Problem(404, f"job {job_id} has no artifact {name!r}")
     from workers.storage import media_type
 
-    return FileResponse(path, media_type=media_type(name), filename=name)
+    return ArtifactResponse(path, media_type=media_type(name), filename=name)

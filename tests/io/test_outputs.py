@@ -75,6 +75,16 @@ def test_write_segmentation_defaults_volume_from_labels(tmp_path: Path) -> None:
         write_segmentation(tmp_path / "bad.h5", labels, [0.0, 1.0])
 
 
+def test_segmentation_and_volume_store_the_algorithm_the_same_way(tmp_path: Path) -> None:
+    extra = {"algorithm": "dalm", "algorithm_version": "1.1.0", "iterations": 3}
+    seg = write_segmentation(tmp_path / "s.h5", np.zeros((2, 2), int), [0.0], extra_attrs=extra)
+    vol = write_volume(tmp_path / "v.h5", np.zeros((2, 2)), None, "dalm", "1.1.0")
+    with h5py.File(seg) as s, h5py.File(vol) as v:
+        for key in ("algorithm", "algorithm_version"):
+            assert s.attrs[key] == v.attrs[key]
+        assert s.attrs["algorithm"] == "dalm" and json.loads(s.attrs["iterations"]) == 3
+
+
 def test_convergence_and_json_are_safe(tmp_path: Path) -> None:
     recs = [
         {"iteration": 1, "residual": np.float32(2.5)},

@@ -358,3 +358,33 @@ def test_geometry_override_the_algorithm_cannot_use_names_geometry(
     catalogue = {a["name"]: a for a in client.get("/v1/algorithms").json()["items"]}
     assert catalogue["dalm"]["geometry_types"] == ["parallel2d", "fan2d"]
     assert catalogue["fbp"]["geometry_types"] == ["parallel2d", "fan2d", "parallel3d", "cone3d"]
+
+
+def test_malformed_json_bodies_are_400(client: TestClient) -> None:
+    for url in ("/v1/jobs", "/v1/datasets"):
+        response = client.post(url, content=b"{", headers={"content-type": "application/json"})
+        assert_problem(response, 400, "not valid JSON")
+
+
+def test_registration_without_path_names_path(client: TestClient) -> None:
+    body = assert_problem(client.post("/v1/datasets", json={}), 422)
+    assert body["errors"][0]["field"] == "path"
+
+
+def test_overlong_idempotency_key_is_400(client: TestClient, dataset: dict[str, Any]) -> None:
+    response = client.post(
+        "/v1/jobs",
+        json={"dataset_id": dataset["id"], "algorithm": "sleep", "params": {}},
+        headers={"Idempotency-Key": "k" * 201},
+    )
+    body = assert_problem(response, 400)
+    assert body["errors"][0]["field"] == "idempotency-key"
+
+
+def test_whole_geometry_error_names_geometry(client: TestClient, tmp_path: Path) -> None:
+    fan = geometry_2d() | {"type": "fan2d"}  # no source/detector distances
+    body = assert_problem(upload(client, write_dx(tmp_path / "f.h5"), geometry=fan), 422)
+    assert {e["field"] for e in body["errors"]} <= {"geometry"} | {
+        f"geometry.{k}" for k in ("source_origin", "origin_detector", "distances")
+    }, body["errors"]
+    assert all(not e["field"].endswith(".body") for e in body["errors"])

@@ -89,6 +89,16 @@ def test_job_runs_and_serves_artifacts_with_range(shared: Any) -> None:
     part = client.get(arts["result.bin"]["href"], headers={"Range": "bytes=100-199"})
     assert part.status_code == 206 and part.content == full.content[100:200]
     assert part.headers["content-range"] == "bytes 100-199/5000"
+    head = client.head(arts["result.bin"]["href"])
+    assert head.status_code == 200 and head.content == b""
+    assert head.headers["content-length"] == "5000" and head.headers["accept-ranges"] == "bytes"
+    for malformed in ("bytes=abc", "bytes=10-5", "items=0-1"):  # RFC 9110: ignored
+        ignored = client.get(arts["result.bin"]["href"], headers={"Range": malformed})
+        assert ignored.status_code == 200 and ignored.content == full.content, malformed
+    beyond = client.get(arts["result.bin"]["href"], headers={"Range": "bytes=9000-"})
+    assert beyond.status_code == 416 and beyond.headers["content-range"] == "bytes */5000"
+    assert beyond.headers["content-type"].startswith("application/problem+json")
+    assert beyond.json()["status"] == 416
     assert client.get(f"/v1/jobs/{job['id']}/artifacts/..%2Fx").status_code == 404
     # Delete removes the record and the files.
     assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
@@ -305,3 +315,16 @@ def test_geometry_given_with_the_dataset_reaches_its_jobs(shared: Any, tmp_path:
     path.write_bytes(client.get(f"/v1/jobs/{job['id']}/artifacts/volume.h5").content)
     with h5py.File(path) as fh:
         assert fh["volume"].shape == (6, 6)
+
+
+def test_dataset_in_use_cannot_be_deleted(shared: Any, tmp_path: Path) -> None:
+    client, _, _ = shared
+    with open(write_dx(tmp_path / "busy.h5"), "rb") as fh:
+        ds = client.post("/v1/datasets", files={"file": ("busy.h5", fh)}).json()
+    job = submit(client, ds["id"], iterations=40, seconds_per_iteration=0.1)
+    response = client.delete(f"/v1/datasets/{ds['id']}")
+    assert response.status_code == 409 and "cancel them first" in response.json()["detail"]
+    assert client.get(f"/v1/datasets/{ds['id']}").status_code == 200
+    client.post(f"/v1/jobs/{job['id']}/cancel")
+    wait_state(client, job["id"], ("cancelled",), timeout=30)
+    assert client.delete(f"/v1/datasets/{ds['id']}").status_code == 204

@@ -1,0 +1,41 @@
+"""Artifact downloads: starlette's FileResponse with RFC 9110 Range handling and problem+json errors."""
+
+from __future__ import annotations
+
+import os
+
+from fastapi.responses import FileResponse
+from starlette.datastructures import Headers
+from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
+from starlette.types import Receive, Scope, Send
+
+from service.errors import problem_response
+
+
+class ArtifactResponse(FileResponse):
+    """A file download; GET and HEAD, ``Range`` answered with 206.
+
+    RFC 9110 §14.2: a Range header the server cannot parse is ignored (200, the whole file), not
+    an error; an unsatisfiable one is 416 with ``Content-Range: bytes */size``, sent here as
+    problem+json like every other error of the API.
+    """
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        http_range = Headers(scope=scope).get("range")
+        if http_range is not None:
+            size = os.stat(self.path).st_size
+            try:
+                self._parse_range_header(http_range, size)
+            except MalformedRangeHeader:
+                headers = [(k, v) for k, v in scope["headers"] if k.lower() != b"range"]
+                scope = {**scope, "headers": headers}
+            except RangeNotSatisfiable:
+                response = problem_response(
+                    416,
+                    f"the requested range lies outside the file's {size} bytes",
+                    headers={"Content-Range": f"bytes */{size}"},
+                    instance=scope.get("path", ""),
+                )
+                await response(scope, receive, send)
+                return
+        await super().__call__(scope, receive, send)
