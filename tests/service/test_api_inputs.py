@@ -388,3 +388,24 @@ def test_whole_geometry_error_names_geometry(client: TestClient, tmp_path: Path)
         f"geometry.{k}" for k in ("source_origin", "origin_detector", "distances")
     }, body["errors"]
     assert all(not e["field"].endswith(".body") for e in body["errors"])
+
+
+@pytest.mark.parametrize(
+    ("params", "field", "needle"),
+    [
+        ({"iterations": True}, "params.iterations", "not true"),
+        ({"iterations": "5"}, "params.iterations", "not the string '5'"),
+        ({"lambda": "0.5"}, "params.lambda", "not the string"),
+        ({"iterations": 5, "tol": float("nan")}, "params.tol", "finite"),
+    ],
+)
+def test_parameters_are_not_coerced_from_bools_or_strings(
+    client: TestClient, dataset: dict[str, Any], params: dict[str, Any], field: str, needle: str
+) -> None:
+    response = client.post(
+        "/v1/jobs",
+        content=json.dumps({"dataset_id": dataset["id"], "algorithm": "tv", "params": params}),
+        headers={"content-type": "application/json"},
+    )
+    body = assert_problem(response, 422, needle)
+    assert body["errors"][0]["field"] == field

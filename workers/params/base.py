@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import types
+import typing
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
 
 InputKind = Literal["projections", "spectral"]
 Queue = Literal["cpu", "gpu"]
@@ -15,9 +17,38 @@ ALL_GEOMETRIES = ("parallel2d", "fan2d", "parallel3d", "cone3d")
 class AlgorithmParams(BaseModel):
     """Parameters of one algorithm: unknown fields are rejected (the API answers 422 naming them)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     device: Literal["cpu", "cuda"] = "cpu"
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bools_or_strings_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
+        """pydantic's lax mode reads ``true`` as 1 and ``"5"`` as 5; a client meant neither."""
+        if value is None or info.field_name is None:
+            return value
+        allowed = _leaf_types(cls.model_fields[info.field_name].annotation)
+        if object in allowed:
+            return value
+        if isinstance(value, bool) and bool not in allowed:
+            raise ValueError(f"a number is expected, not {str(value).lower()}")
+        if isinstance(value, str) and allowed - {type(None)} <= {int, float}:
+            raise ValueError(f"a number is expected, not the string {value!r}")
+        return value
+
+
+def _leaf_types(annotation: Any) -> set[Any]:
+    """The plain types an annotation admits (unions and Literal values flattened); object = any."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return set().union(*(_leaf_types(a) for a in typing.get_args(annotation)))
+    if origin is Literal:
+        return {type(v) for v in typing.get_args(annotation)}
+    if origin is typing.Annotated:
+        return _leaf_types(typing.get_args(annotation)[0])
+    if isinstance(annotation, type) and annotation in (int, float, bool, str, type(None)):
+        return {annotation}
+    return {object}  # containers, models, enums: pydantic's own checks apply
 
 
 @dataclass(frozen=True)
