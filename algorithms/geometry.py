@@ -14,6 +14,7 @@ Angles are radians inside this module; the JSON edge (``geometry_schema``) speak
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import ClassVar, Literal
 
@@ -246,6 +247,14 @@ class Parallel3D(_Flat3D):
     """3D parallel beam rotating about z (tilt series included)."""
 
     type: ClassVar[GeometryType] = "parallel3d"
+
+    @property
+    def one_slice_per_row(self) -> bool:
+        """Each volume slice is seen by exactly one detector row (same count and pitch), so the
+        problem splits into independent 2D slices; otherwise rows interpolate between slices."""
+        return self.volume.shape[0] == self.det_rows and math.isclose(
+            self.volume.voxel_size[0], self.det_spacing[0]
+        )
 
     def slice_geometry(self) -> Parallel2D:
         """The 2D geometry of one detector row / volume slice (slice-separable algorithms)."""

@@ -96,13 +96,13 @@ def parse_value(text: str) -> Any:
         return text
 
 
-def parse_params(items: list[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` -> dict; ValueError naming a malformed item."""
+def parse_params(items: list[str], option: str = "--param") -> dict[str, Any]:
+    """``["key=value", ...]`` -> dict; ValueError naming a malformed item and its ``option``."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, value = item.partition("=")
         if not sep or not key.strip():
-            raise ValueError(f"--param {item!r} is not KEY=VALUE")
+            raise ValueError(f"{option} {item!r} is not KEY=VALUE")
         out[key.strip()] = parse_value(value)
     return out
 
@@ -210,6 +210,8 @@ def main(args: argparse.Namespace) -> int:
         return _fail("--algorithm NAME is needed (tomoseg reconstruct --list shows them)")
     if args.outdir is None:
         return _fail("-o OUTDIR is needed")
+    if args.outdir.exists() and not args.outdir.is_dir():
+        return _fail(f"-o {args.outdir} exists and is not a folder")
     try:
         entry = get_entry(args.algorithm)
     except KeyError as exc:
@@ -240,9 +242,11 @@ def main(args: argparse.Namespace) -> int:
             return _fail(f"{args.geometry} is not valid JSON: {exc.msg} (line {exc.lineno})")
     try:
         rows = _parse_rows(args.rows)
-        references = dict(parse_params(args.reference))
+        references = dict(parse_params(args.reference, option="--reference"))
     except ValueError as exc:
         return _fail(str(exc))
+    if rows is not None and not entry.takes_rows:
+        return _fail(f"{entry.name} reconstructs the whole dataset; it does not take --rows")
     if not args.file.exists():
         return _fail(f"{args.file} does not exist")
     from algorithms.io.datasets import DatasetError, inspect_dataset

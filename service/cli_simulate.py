@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -143,8 +144,22 @@ def _geometry(args: argparse.Namespace, is3d: bool) -> Any:
             geo = geo.with_center_offset(args.center_offset)
         return geo
     kind = args.geometry_type or ("parallel3d" if is3d else "parallel2d")
-    geo = default_geometry(kind, size=args.size or 128, angles=args.angles, arc_deg=args.arc)
-    return geo.with_center_offset(args.center_offset) if args.center_offset else geo
+    size = 128 if args.size is None else args.size
+    geo = default_geometry(kind, size=size, angles=args.angles, arc_deg=args.arc)
+    if not args.center_offset:
+        return geo
+    return _widened(geo, args.center_offset).with_center_offset(args.center_offset)
+
+
+def _widened(geo: Any, center_offset: float) -> Any:
+    """The default detector covers the grid; a shifted axis moves the object sideways by up to
+    ``center_offset`` pixels, so widen the detector by that much on each side (no truncation)."""
+    from dataclasses import replace
+
+    extra = 2 * math.ceil(abs(center_offset))
+    if hasattr(geo, "det_cols"):
+        return replace(geo, det_cols=int(geo.det_cols) + extra)
+    return replace(geo, det_count=int(geo.det_count) + extra)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -160,6 +175,8 @@ def main(args: argparse.Namespace) -> int:
         return _fail("a PHANTOM name is needed (tomoseg simulate --list shows them)")
     if args.output is None:
         return _fail("-o FILE.h5 is needed")
+    if args.output.is_dir():
+        return _fail(f"-o {args.output} is a directory; give a file name such as scan.h5")
     is3d = _is_3d(args.phantom)
     try:
         geometry = _geometry(args, is3d)

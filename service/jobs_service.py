@@ -233,7 +233,13 @@ def _slab_plan(
 ) -> list[tuple[int, int]]:
     if not separable or slab_rows <= 0 or not geometry or geometry.get("type") != "parallel3d":
         return []
-    rows = int(geometry.get("detector", {}).get("rows", 0))
-    if rows <= slab_rows:
+    from algorithms.geometry import Parallel3D
+    from algorithms.geometry_schema import geometry_from_json
+
+    parsed = geometry_from_json(geometry, center_offset=0.0)  # the centre does not matter here
+    # Rows that interpolate between volume slices do not split into independent slabs.
+    if not isinstance(parsed, Parallel3D) or not parsed.one_slice_per_row:
         return []
-    return split_rows(rows, slab_rows)
+    if parsed.det_rows <= slab_rows:
+        return []
+    return split_rows(parsed.det_rows, slab_rows)

@@ -110,3 +110,28 @@ def test_every_slab_finds_the_same_auto_centre(tmp_path: Path) -> None:
         )
     assert used[0] == used[1] == used[2]
     assert abs(used[0] - 1.0) < 0.5
+
+
+@pytest.mark.parametrize("params", [SIRTParams(iterations=20), CGLSParams(iterations=8)])
+def test_parallel3d_with_coarser_slices_than_rows_uses_the_3d_operator(
+    tmp_path: Path, params
+) -> None:
+    """8 detector rows seeing 4 slices of twice the pitch: not slice-separable, still solvable."""
+    from dataclasses import replace
+
+    from algorithms.geometry import VolumeGrid
+
+    fine = default_geometry("parallel3d", size=8, angles=16)
+    sim = simulate("shepp_logan_3d", SimulationRequest(geometry=fine, seed=2))
+    coarse = replace(fine, volume=VolumeGrid(shape=(4, 8, 8), voxel_size=(2.0, 1.0, 1.0)))
+    assert fine.one_slice_per_row and not coarse.one_slice_per_row
+    data_path, _ = write_simulated(tmp_path / "v.h5", sim)
+    ctx = JobContext(dataset_path=data_path, outdir=tmp_path, geometry=geometry_to_json(coarse))
+    summary = run(ctx, params)
+    assert summary["shape"] == [4, 8, 8]
+    with h5py.File(tmp_path / "volume.h5") as f:
+        volume = f["volume"][()]
+    # The coarse slices approximate pairs of fine truth slices.
+    pairs = 0.5 * (sim.volume[0::2] + sim.volume[1::2])
+    assert np.corrcoef(volume.ravel(), pairs.ravel())[0, 1] > 0.8
+    assert summary["final_relative_residual"] < 0.4

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import h5py
+import numpy as np
 import pytest
 
 from service import cli, cli_reconstruct
@@ -91,6 +92,9 @@ def test_reconstruct_end_to_end_quiet_when_piped(dataset: Path, tmp_path: Path, 
         (["--algorithm", "fbp", "--param", "filter=box"], "filter"),
         (["--algorithm", "fbp", "--rows", "5"], "START:STOP"),
         (["--algorithm", "shape3d"], "accepts parallel3d, cone3d geometries, not parallel2d"),
+        (["--algorithm", "dalm", "--rows", "0:1"], "does not take --rows"),
+        (["--algorithm", "sart", "--param", "subsets=21"], "exceeds the dataset's 20 angles"),
+        (["--algorithm", "fbp", "--reference", "c"], "--reference 'c' is not KEY=VALUE"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(
@@ -184,3 +188,36 @@ def test_projection_algorithm_on_spectral_data_exits_2(tmp_path: Path, capsys) -
         ["reconstruct", str(data), "--algorithm", "sirt", "-o", str(tmp_path / "o")], capsys
     )
     assert code == 2 and "sirt needs projections data, not spectral data" in err
+
+
+def test_outputs_that_cannot_be_written_exit_2_before_any_work(
+    dataset: Path, tmp_path: Path, capsys
+) -> None:
+    code, _, err = _run(
+        ["reconstruct", str(dataset), "--algorithm", "fbp", "-o", str(dataset)], capsys
+    )
+    assert code == 2 and "is not a folder" in err
+    code, _, err = _run(["simulate", "shepp_logan", "-o", str(tmp_path)], capsys)
+    assert code == 2 and "is a directory" in err
+    code, _, err = _run(
+        ["simulate", "shepp_logan", "-o", str(tmp_path / "z.h5"), "--size", "0"], capsys
+    )
+    assert code == 2 and "size must be >= 4, got 0" in err
+
+
+def test_usage_errors_are_one_line(capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        cli.main(["simulate", "shepp_logan", "-o", "x.h5", "--type", "cone2d"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and len(err.strip().splitlines()) == 1 and "--help" in err
+
+
+def test_center_offset_widens_the_default_detector(tmp_path: Path, capsys) -> None:
+    """A shifted axis must not push the object off the detector (data for testing "auto")."""
+    out = tmp_path / "off.h5"
+    argv = ["simulate", "shepp_logan", "-o", str(out), "--size", "32", "--angles", "12"]
+    assert _run([*argv, "--center-offset", "2.5"], capsys)[0] == 0
+    with h5py.File(out) as f:
+        data = f["exchange/data"][()]
+    assert data.shape == (12, 1, 38)
+    assert np.abs(data[..., [0, -1]]).max() < 1e-6  # nothing reaches the outermost columns

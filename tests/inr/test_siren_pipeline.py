@@ -88,6 +88,9 @@ def test_siren_pipeline_writes_volume_weights_and_convergence(tmp_path, disk_dat
     assert volume.shape == (32, 32) and volume.dtype == np.float32
     assert attrs["algorithm"] == "siren"
     np.testing.assert_allclose(attrs["voxel_size"], [0.5, 0.5])
+    # The geometry attribute describes the grid that was sampled, not the coarser input grid.
+    assert attrs["geometry"]["volume"] == {"shape": [32, 32], "voxel_size": [0.5, 0.5]}
+    assert "rows" in attrs and attrs["rows"] is None
     # The saved function re-samples the stored volume bit for bit.
     function = load_function(tmp_path / "out" / WEIGHTS)
     assert np.array_equal(function.sample(upsample=2), volume)

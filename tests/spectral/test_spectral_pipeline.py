@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from algorithms.geometry_schema import geometry_to_json
+from algorithms.io.datasets import DatasetError
 from algorithms.io.exchange import write_data_exchange
 from algorithms.spectral.classify import classify_regions, segment_regions
 from algorithms.spectral.library import build_library, find_material
@@ -94,16 +95,37 @@ def test_malformed_calibration_file_is_rejected(tmp_path):
     data = _write(tmp_path / "bag.h5", _phantom(BAG))
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "tomoseg.spectral.calibration/1", "p": [1.0]}))
-    with pytest.raises(ValueError, match="lacks"):
-        run(
-            JobContext(dataset_path=data, outdir=tmp_path / "o"),
-            SpectralParams(calibration=str(bad)),
-        )
-    with pytest.raises(ValueError, match="not found"):
-        run(
-            JobContext(dataset_path=data, outdir=tmp_path / "o"),
-            SpectralParams(calibration=str(tmp_path / "missing.json")),
-        )
+    garbage = tmp_path / "garbage.json"
+    garbage.write_bytes(b"\x89HDF\r\n")  # e.g. a volume.h5 named as the calibration
+    # Bad input (DatasetError: CLI exit 2), found before any reconstruction.
+    for path, match in (
+        (bad, "lacks"),
+        (tmp_path / "missing.json", "not found"),
+        (garbage, "not a calibration"),
+    ):
+        with pytest.raises(DatasetError, match=match):
+            run(
+                JobContext(dataset_path=data, outdir=tmp_path / "o"),
+                SpectralParams(calibration=str(path)),
+            )
+
+
+def test_calibration_inputs_are_checked_before_the_reconstruction(tmp_path):
+    phantom = _phantom(CALIBRATION)
+    references = rod_references(phantom)
+    with pytest.raises(ValueError, match="unknown element 'Xx'"):
+        SpectralCalibrateParams(references=[{**references[0], "formula": "Xx9"}, *references[1:]])
+    outside = {**references[0], "roi": {"center": [500.0, 500.0], "radius": 3.0}}
+    params = SpectralCalibrateParams(references=[outside, *references[1:]])
+    steps: list[str] = []
+    ctx = JobContext(
+        dataset_path=_write(tmp_path / "rods.h5", phantom),
+        outdir=tmp_path / "o",
+        progress=lambda **kw: steps.append(kw["stage"]),
+    )
+    with pytest.raises(DatasetError, match="lies outside the \\[40, 40\\] volume"):
+        run(ctx, params)
+    assert set(steps) == {"load"}  # nothing was reconstructed
 
 
 def test_params_are_validated_and_catalogued():

@@ -68,6 +68,8 @@ class AlgorithmEntry:
     queue: Queue = "cpu"
     # True when a parallel3d job can be split into slabs of detector rows (FBP, SIRT, CGLS, TV).
     slab_separable: bool = False
+    # True when the pipeline honours ``JobContext.rows`` (a parallel3d slab of detector rows).
+    takes_rows: bool = False
     # The geometry types (contract v1 ``type``) the pipeline accepts; checked before a job runs.
     geometry_types: tuple[str, ...] = ALL_GEOMETRIES
 

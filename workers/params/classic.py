@@ -68,7 +68,13 @@ class TVParams(AlgorithmParams):
 
 ENTRIES = [
     AlgorithmEntry(
-        "fbp", "1.0.0", "Filtered backprojection / FDK", FBPParams, PIPELINE, slab_separable=True
+        "fbp",
+        "1.0.0",
+        "Filtered backprojection / FDK",
+        FBPParams,
+        PIPELINE,
+        slab_separable=True,
+        takes_rows=True,
     ),
     AlgorithmEntry(
         "sirt",
@@ -77,8 +83,9 @@ ENTRIES = [
         SIRTParams,
         PIPELINE,
         slab_separable=True,
+        takes_rows=True,
     ),
-    AlgorithmEntry("sart", "1.0.0", "SART / OS-SART", SARTParams, PIPELINE),
+    AlgorithmEntry("sart", "1.0.0", "SART / OS-SART", SARTParams, PIPELINE, takes_rows=True),
     AlgorithmEntry(
         "cgls",
         "1.0.0",
@@ -86,6 +93,7 @@ ENTRIES = [
         CGLSParams,
         PIPELINE,
         slab_separable=True,
+        takes_rows=True,
     ),
     AlgorithmEntry(
         "tv",
@@ -94,5 +102,6 @@ ENTRIES = [
         TVParams,
         PIPELINE,
         slab_separable=True,
+        takes_rows=True,
     ),
 ]

@@ -69,5 +69,6 @@ ENTRIES = [
         params=SirenParams,
         pipeline="workers.pipelines.siren:run",
         queue="cpu",
+        takes_rows=True,
     ),
 ]

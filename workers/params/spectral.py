@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams
 
@@ -45,6 +45,15 @@ class ReferenceMaterial(BaseModel):
     ]
     density: Annotated[float, Field(gt=0.0, le=30.0, description="g/cm^3")]
     roi: RegionOfInterest
+
+    @field_validator("formula")
+    @classmethod
+    def _known_elements(cls, formula: str) -> str:
+        """Parse now (unknown elements, bad weights), not after the reconstruction."""
+        from algorithms.spectral.materials import mass_fractions
+
+        mass_fractions(formula)
+        return formula
 
 
 class _Reconstruction(AlgorithmParams):

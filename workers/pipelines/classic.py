@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from algorithms.geometry import Geometry, Parallel3D
-from algorithms.io.datasets import Dataset, load_dataset
+from algorithms.io.datasets import Dataset, DatasetError, load_dataset
 from algorithms.io.outputs import write_convergence, write_volume
 from algorithms.progress import Callback
 from algorithms.recon.result import ReconResult
@@ -122,7 +122,8 @@ def reconstruct(
     data: np.ndarray,
     callback_for: Callable[[str, float, float], Callback],
 ) -> tuple[torch.Tensor, list[dict[str, Any]], dict[str, Any]]:
-    """Reconstruct ``data`` (float32, the geometry's layout); parallel3d runs slice by slice.
+    """Reconstruct ``data`` (float32, the geometry's layout); parallel3d with one volume slice per
+    detector row runs slice by slice, any other parallel3d volume with the 3D operator.
 
     ``callback_for(stage, lo, hi)`` gives the algorithm callback for the progress share [lo, hi].
     Returns the volume, the convergence records and extra settings used (e.g. ``lambda_used``).
@@ -134,7 +135,7 @@ def reconstruct(
     if isinstance(params, FBPParams):
         vol = fbp(geometry, data, filter=params.filter, device=device)
         return vol, [], {}
-    if isinstance(geometry, Parallel3D):
+    if isinstance(geometry, Parallel3D) and geometry.one_slice_per_row:
         # slice-separable: the same 2D problem per detector row, so slabs give identical slices
         slice_geo = geometry.slice_geometry()
         op = make_projector(slice_geo, device=device)
@@ -188,6 +189,10 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
     )
     if ds.kind != "projections":
         raise ValueError(f"{name} reconstructs single-channel projections, got {ds.kind} data")
+    if isinstance(params, SARTParams) and (params.subsets or 0) > ds.geometry.num_angles:
+        raise DatasetError(
+            f"sart: subsets={params.subsets} exceeds the dataset's {ds.geometry.num_angles} angles"
+        )
     ctx.progress(stage="load", fraction=_LOAD, message=f"data {list(ds.data.shape)}")
     volume, records, extra = reconstruct(name, params, ds.geometry, ds.data, ctx.callback)
     # FBP builds no projector; one just for the residual would cost more than the FBP itself

@@ -82,15 +82,22 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
     ctx.progress(stage="write", fraction=0.95, message="volume.h5")
     params_json = params.model_dump(mode="json", by_alias=True)
     resolved = {"preset": preset, **settings.to_dict()}
+    # The file's geometry describes the grid actually sampled (finer with ``upsample``).
+    geometry_json = dict(ds.geometry_json)
+    geometry_json["volume"] = {"shape": list(grid.shape), "voxel_size": list(grid.voxel_size)}
     write_volume(
         ctx.artifact("volume.h5"),
         volume,
-        ds.geometry_json,
+        geometry_json,
         algorithm="siren",
         algorithm_version=entry.version,
         params=params_json,
         voxel_size=list(grid.voxel_size),
-        extra_attrs={"settings": resolved, "center_offset_used": ds.meta.get("center_offset_used")},
+        extra_attrs={
+            "settings": resolved,
+            "center_offset_used": ds.meta.get("center_offset_used"),
+            "rows": ds.meta.get("rows"),
+        },
     )
     with atomic_path(ctx.artifact(WEIGHTS)) as tmp:
         config = save_function(function, tmp)
@@ -105,6 +112,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
         "seconds_per_iteration": round(result.seconds_per_iteration, 5),
         "final_loss": result.convergence[-1]["loss"] if result.convergence else None,
         "center_offset_used": ds.meta.get("center_offset_used"),
+        "rows": ds.meta.get("rows"),
         "seconds": round(time.perf_counter() - start, 3),
     }
     write_convergence(ctx.artifact("convergence.json"), result.convergence, **summary)

@@ -143,14 +143,28 @@ def _write_common(
     )
 
 
+def _check_rois(references: list[dict[str, Any]], shape: tuple[int, ...]) -> None:
+    """Every reference ROI must cover pixels of the volume: found before the reconstruction."""
+    from algorithms.spectral.classify import circular_mask
+
+    for ref in references:
+        roi = ref["roi"]
+        if not circular_mask(shape[-2:], tuple(roi["center"]), roi["radius"]).any():  # type: ignore[arg-type]
+            raise DatasetError(
+                f"reference {ref['name']!r}: its roi (centre {list(roi['center'])}, radius "
+                f"{roi['radius']}) lies outside the {list(shape[-2:])} volume"
+            )
+
+
 def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str, Any]:
     """Reconstruct the reference scan, measure each rod's mean LACs and fit SIMCAD's model."""
     start = time.perf_counter()
     ctx.progress(stage="load", fraction=0.0)
     dataset, sinograms, geometry = _load_spectral(ctx, params.row)
+    refs = [r.model_dump() for r in params.references]
+    _check_rois(refs, tuple(geometry.volume.shape))
     ctx.progress(stage="load", fraction=_LOAD)
     images, records, recon_s = _reconstruct(ctx, params, sinograms, geometry)
-    refs = [r.model_dump() for r in params.references]
     measured = measure_references(
         images, refs, params.erosion, _refit_inputs(params, sinograms, geometry)
     )
@@ -188,17 +202,23 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
 
 def load_calibration(ctx: JobContext, reference: str) -> tuple[Calibration, str]:
     """Resolve the ``calibration`` parameter (path or id) and validate the file."""
+    # A calibration that cannot be used is bad input (CLI exit 2), found before any work.
     try:
         path = ctx.resolve_reference(reference)
     except (KeyError, FileNotFoundError) as exc:
-        raise ValueError(f"calibration {reference!r} not found: {exc}") from exc
+        raise DatasetError(f"calibration {reference!r} not found: {exc}") from exc
     try:
-        doc = json.loads(Path(path).read_text())
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise ValueError(f"calibration {reference!r} not found (no file {path})") from None
-    except (OSError, json.JSONDecodeError) as exc:
-        raise ValueError(f"calibration {reference!r} is not readable JSON: {exc}") from exc
-    calibration = Calibration.from_json(doc)
+        raise DatasetError(f"calibration {reference!r} not found (no file {path})") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DatasetError(
+            f"calibration {reference!r} is not a calibration.json (unreadable JSON: {exc})"
+        ) from None
+    try:
+        calibration = Calibration.from_json(doc)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise DatasetError(f"calibration {reference!r}: {exc}") from None
     return calibration, str(doc.get("id") or calibration.id)
 
 
