@@ -6,9 +6,10 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
+from algorithms.io.gltf import metres_per_unit  # numpy only; trimesh is imported when writing
 
 MAX_ANGLES = 100_000
 MAX_DET = 65_536
@@ -83,6 +84,13 @@ class GeometrySpec(BaseModel):
     origin_detector: Annotated[float, Field(ge=0)] | None = None
     volume: VolumeSpec | None = None
     units: str = Field(default="mm", max_length=16)
+
+    @field_validator("units")
+    @classmethod
+    def _known_length_unit(cls, units: str) -> str:
+        # the unit table of the mesh writer: a unit it cannot convert would fail after a whole fit
+        metres_per_unit(units)
+        return units
 
     @model_validator(mode="after")
     def _check(self) -> GeometrySpec:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import logging
 import queue
 import re
 import threading
@@ -14,8 +15,11 @@ from fastapi import Request
 from fastapi.concurrency import run_in_threadpool
 from python_multipart.exceptions import MultipartParseError
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import ClientDisconnect
 
 from service.errors import Problem
+
+log = logging.getLogger(__name__)
 
 Buffer = bytes | memoryview
 MAX_FORM_FIELD = 1024 * 1024
@@ -28,6 +32,25 @@ def safe_filename(name: str, default: str = "data.h5") -> str:
     """A plain file name: no folders, no leading dots, only portable characters."""
     base = SAFE_NAME.sub("_", Path(name.replace("\\", "/")).name).lstrip(".")
     return base[:200] or default
+
+
+def stored_name(name: str, content: Path) -> str:
+    """``safe_filename(name)`` with the suffix the readers go by made to match the content:
+    a .npy array sent as ``scan.h5`` is stored as ``scan.npy``, an HDF5 file sent as ``x.npy`` as
+    ``x.h5`` (content that is neither keeps its name: validation answers 415)."""
+    from service.inspection import InvalidDataset, sniff_format
+
+    safe = safe_filename(name)
+    try:
+        fmt = sniff_format(content)
+    except (InvalidDataset, OSError):
+        return safe
+    is_npy = safe.lower().endswith(".npy")
+    if fmt == "npy" and not is_npy:
+        return f"{Path(safe).stem if '.' in safe else safe}.npy"
+    if fmt == "hdf5" and is_npy:
+        return f"{safe[:-4] or 'data'}.h5"
+    return safe
 
 
 @dataclass
@@ -122,6 +145,13 @@ def check_declared_length(request: Request, limit: int) -> None:
         raise Problem(413, f"upload of {declared} bytes exceeds the limit of {limit} bytes")
 
 
+def _disconnected() -> Problem:
+    """The client went away mid-body: an ordinary end of a request (no traceback in the log);
+    the caller removes what was stored."""
+    log.info("client disconnected during an upload")
+    return Problem(400, "the client disconnected before the upload was complete")
+
+
 async def receive_raw(request: Request, target: Path, limit: int) -> Received:
     """The request body is the file."""
     guard, writer = _SizeGuard(limit), _Writer(target)
@@ -129,6 +159,8 @@ async def receive_raw(request: Request, target: Path, limit: int) -> Received:
         async for chunk in request.stream():
             guard.add(len(chunk))
             await writer.put(chunk)
+    except ClientDisconnect:
+        raise _disconnected() from None
     finally:
         digest = writer.close()
     return Received(filename=target.name, size=guard.total, sha256=digest)
@@ -225,6 +257,8 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
             writer.put_sync(piece)
     except MultipartParseError as exc:
         raise Problem(400, f"malformed multipart body: {exc}") from exc
+    except ClientDisconnect:
+        raise _disconnected() from None
     finally:
         digest = writer.close()
     if not seen_file and not got.filename:

@@ -161,23 +161,28 @@ class PageTokenError(ValueError):
     """A page_token that this server did not issue."""
 
 
-def encode_page_token(created: datetime, job_id: str) -> str:
-    raw = json.dumps([created.isoformat(), job_id]).encode()
+def encode_page_token(created: datetime, row_id: str, scope: str = "") -> str:
+    """An opaque token for the page after (created, row_id) of the listing named ``scope``."""
+    raw = json.dumps([created.isoformat(), row_id, scope]).encode()
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
 
-def decode_page_token(token: str) -> tuple[datetime, str]:
+def decode_page_token(token: str, scope: str = "") -> tuple[datetime, str]:
+    """(created, row_id) of a token issued for the listing ``scope``; PageTokenError otherwise."""
     try:
         padded = token + "=" * (-len(token) % 4)
-        created_s, job_id = json.loads(base64.urlsafe_b64decode(padded.encode()))
+        created_s, row_id, token_scope = json.loads(base64.urlsafe_b64decode(padded.encode()))
         created = as_utc(datetime.fromisoformat(created_s))
-        if not isinstance(job_id, str) or created is None:
+        if not isinstance(row_id, str) or created is None:
             raise ValueError
-        return created, job_id
     except Exception as exc:  # any malformed token is the client's error
         raise PageTokenError(
             f"page_token {token[:40]!r} is not a token this server issued"
         ) from exc
+    if token_scope != scope:
+        # A token continues the listing it came from only (same resource, same filter).
+        raise PageTokenError(f"page_token {token[:40]!r} belongs to another listing")
+    return created, row_id
 
 
 _ENGINES: dict[str, Engine] = {}
@@ -259,14 +264,14 @@ class Store:
         q = select(DatasetRow)
         if owner is not None:
             q = q.where(DatasetRow.owner == owner)
-        return self._page(q, DatasetRow, page_size, page_token)
+        return self._page(q, DatasetRow, page_size, page_token, f"datasets|{owner}")
 
     def _page(
-        self, q: Any, model: Any, page_size: int, page_token: str | None
+        self, q: Any, model: Any, page_size: int, page_token: str | None, scope: str
     ) -> tuple[list, str | None]:
         """One page of ``q`` newest first on (created, id), and the token of the next page."""
         if page_token:
-            created, last_id = decode_page_token(page_token)
+            created, last_id = decode_page_token(page_token, scope)
             q = q.where(
                 or_(
                     model.created < created,
@@ -278,7 +283,8 @@ class Store:
             rows = list(s.scalars(q))
         if len(rows) > page_size:
             last = rows[page_size - 1]
-            return rows[:page_size], encode_page_token(as_utc(last.created) or utcnow(), last.id)
+            token = encode_page_token(as_utc(last.created) or utcnow(), last.id, scope)
+            return rows[:page_size], token
         return rows, None
 
     def delete_dataset(self, dataset_id: str) -> None:
@@ -317,7 +323,7 @@ class Store:
             q = q.where(JobRow.state == state)
         if owner is not None:
             q = q.where(JobRow.owner == owner)
-        return self._page(q, JobRow, page_size, page_token)
+        return self._page(q, JobRow, page_size, page_token, f"jobs|{state}|{owner}")
 
     def count_active(self, owner: str) -> int:
         with self.session() as s:

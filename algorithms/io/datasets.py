@@ -2,13 +2,15 @@
 
 ``load_dataset`` returns line integrals as float32 with the geometry that goes with them:
 
-- Data Exchange: ``/exchange/data`` (angles, rows, cols), ``/exchange/theta`` in degrees. With
-  ``/exchange/data_white`` and ``/exchange/data_dark`` the data are raw intensities and get
-  flat/dark correction and -log. Spectral: (bins, angles, rows, cols) + ``/exchange/energy_kev``.
+- Data Exchange: ``/exchange/data`` (angles, rows, cols), ``/exchange/theta`` in degrees (radians
+  with ``units="rad"``, converted). With ``/exchange/data_white`` and ``/exchange/data_dark`` the
+  data are raw intensities and get flat/dark correction and -log. Spectral: (bins, angles, rows,
+  cols) + ``/exchange/energy_kev``.
 - NXtomo: ``data``, ``rotation_angle`` and ``image_key`` under any NXtomo entry (paths can be
   overridden); key 0 frames are projections, 1 flats, 2 darks, 3 (invalid) and -1 (alignment)
   are ignored.
-- ``.npy`` with the geometry JSON beside it (``X.json`` or ``X.geometry.json``).
+- ``.npy`` with the geometry JSON beside it (``X.json`` or ``X.geometry.json``); with a 2D geometry
+  a 3D array is (angles, 1, det) or spectral (bins, angles, det), see ``_fit_npy_layout``.
 
 Geometry precedence: the ``geometry`` argument (the request / command line) > ``/tomoseg/geometry``
 in the file > a default ``parallel2d`` (rows == 1) or ``parallel3d`` with the file's angles, unit
@@ -39,6 +41,9 @@ DatasetKind = Literal["projections", "spectral"]
 DEFAULT_MAX_BYTES = 8 * 1024**3
 MAX_BYTES_ENV = "TOMOSEG_MAX_DATASET_BYTES"
 SUPPORTED_KINDS = "fiu"  # float, signed and unsigned integers (numpy dtype.kind)
+# flats/darks up to this (read as float64) are checked whole by inspect_dataset
+INSPECT_FIELD_BYTES = 64 * 1024**2
+SIZE_UNITS = (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3))
 NXTOMO_DEFAULT_PATHS = {
     "data": ("data/data", "instrument/detector/data"),
     "rotation_angle": ("data/rotation_angle", "sample/rotation_angle"),
@@ -96,11 +101,59 @@ class _Source:
     frame_index: np.ndarray | None = None  # NXtomo: frames with image_key 0
     energies_kev: np.ndarray | None = None
     file: h5py.File | None = None
+    stored_shape: tuple[int, ...] | None = None  # .npy: the array's own shape, for messages
+
+
+def _format_bytes(n: int) -> str:
+    """A size for messages in the largest unit that still reads >= 1: 512 bytes, 3.07 kB, 8.59 GB."""
+    for unit, scale in SIZE_UNITS:
+        if round(n / scale, 2) >= 1:
+            return f"{n / scale:.2f} {unit}"
+    return f"{n} bytes"
+
+
+def _check_finite(arr: np.ndarray, name: str) -> None:
+    if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+        bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
+        raise DatasetError(f"{name} contains {bad} NaN or Inf values")
 
 
 def _check_dtype(dtype: np.dtype, name: str) -> None:
     if dtype.kind not in SUPPORTED_KINDS or dtype.itemsize > 8:
         raise DatasetError(f"{name} has unsupported dtype {dtype}; expected float or integer data")
+
+
+def _units_attr(ds: Any) -> str:
+    raw = getattr(ds, "attrs", {}).get("units", "")
+    if isinstance(raw, np.ndarray):  # a one-element array attribute
+        raw = raw.ravel()[0] if raw.size == 1 else ""
+    return (raw.decode() if isinstance(raw, bytes) else str(raw)).strip().lower()
+
+
+def _read_numbers(ds: Any, name: str, unit: str) -> np.ndarray:
+    """``ds`` as a 1D float64 array; strings or compound data are a DatasetError, not a ValueError."""
+    if not isinstance(ds, h5py.Dataset):
+        raise DatasetError(f"{name} is not a dataset")
+    raw = np.asarray(ds[()])
+    if raw.dtype.kind not in SUPPORTED_KINDS:
+        raise DatasetError(f"{name} must hold numbers ({unit}), got dtype {raw.dtype}")
+    return raw.astype(np.float64).ravel()
+
+
+def _read_angles(ds: Any, name: str) -> tuple[np.ndarray, str]:
+    """Angles in degrees and the unit they are stored in: a ``units`` attribute starting with
+    "rad" (rad, radian, radians) is converted, anything else (or none) is taken as degrees."""
+    unit = "radians" if _units_attr(ds).startswith("rad") else "degrees"
+    angles = _read_numbers(ds, name, unit)
+    return (np.rad2deg(angles) if unit == "radians" else angles), unit
+
+
+def _check_finite_angles(angles: np.ndarray, name: str, unit: str) -> None:
+    bad = int(np.count_nonzero(~np.isfinite(angles)))
+    if bad:
+        raise DatasetError(
+            f"{name} must hold numbers ({unit}), not NaN or Inf ({bad} of {angles.size} values)"
+        )
 
 
 def _read_geometry_attr(f: h5py.File) -> dict[str, Any] | None:
@@ -212,12 +265,21 @@ def _open_npy(path: Path) -> _Source:
             except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise DatasetError(f"{side.name} is not valid JSON: {exc}") from None
             break
-    data = arr
-    if arr.ndim == 2:
-        data = arr[:, None, :]  # (angles, det) -> (angles, 1, det), a view of the memmap
-    elif arr.ndim == 3 and geometry and str(geometry.get("type", "")).endswith("2d"):
-        data = arr[:, :, None, :]  # spectral 2D sinograms (bins, angles, det)
-    return _Source("npy", data, path.name, None, geometry)
+    data = arr[:, None, :] if arr.ndim == 2 else arr  # (angles, det) -> (angles, 1, det), a view
+    shape = tuple(int(n) for n in arr.shape)
+    return _Source("npy", data, path.name, None, geometry, stored_shape=shape)
+
+
+def _fit_npy_layout(src: _Source, spec: GeometrySpec) -> _Source:
+    """A 3D ``.npy`` with a 2D geometry: one sinogram in the Data Exchange layout (angles, 1, det)
+    when its middle axis is 1 and its first axis holds the geometry's angles, otherwise spectral
+    sinograms (bins, angles, det). Decided here, once the geometry actually used is known."""
+    if src.stored_shape is None or len(src.stored_shape) != 3 or len(spec.data_shape) != 2:
+        return src
+    n_angles, middle = src.stored_shape[0], src.stored_shape[1]
+    if middle == 1 and n_angles == spec.data_shape[0]:
+        return src
+    return replace(src, data=src.data[:, :, None, :])
 
 
 def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _Source:
@@ -226,15 +288,24 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _So
         raise DatasetError("/exchange/data is not a dataset")
     theta = None
     if "exchange/theta" in f:
-        theta = np.asarray(f["exchange/theta"][()], dtype=np.float64).ravel()
+        theta, unit = _read_angles(f["exchange/theta"], "/exchange/theta")
+        _check_finite_angles(theta, "/exchange/theta", unit)
     energies = None
     if "exchange/energy_kev" in f:
-        energies = np.asarray(f["exchange/energy_kev"][()], dtype=np.float64).ravel()
+        energies = _read_numbers(f["exchange/energy_kev"], "/exchange/energy_kev", "keV")
     white = f.get("exchange/data_white")
     dark = f.get("exchange/data_dark")
     if (white is None) != (dark is None):
         missing = "data_dark" if dark is None else "data_white"
         raise DatasetError(f"/exchange/{missing} is missing (raw data need both flats and darks)")
+    for name, ref in (("data_white", white), ("data_dark", dark)):
+        if ref is not None and (
+            not isinstance(ref, h5py.Dataset) or ref.ndim not in (data.ndim - 1, data.ndim)
+        ):
+            shape = getattr(ref, "shape", "a group")
+            raise DatasetError(
+                f"/exchange/{name} has shape {shape}; expected frames shaped like /exchange/data's"
+            )
     return _Source(
         "spectral" if (energies is not None or data.ndim == 4) else "dxchange",
         data,
@@ -259,11 +330,7 @@ def _open_nxtomo(
     angles_ds = _nx_get(root, "rotation_angle", overrides)
     keys_ds = _nx_get(root, "image_key", overrides)
     keys = np.asarray(keys_ds[()]).astype(np.int64).ravel()
-    angles = np.asarray(angles_ds[()], dtype=np.float64).ravel()
-    units = angles_ds.attrs.get("units", b"degree")
-    units = units.decode() if isinstance(units, bytes) else str(units)
-    if units.lower().startswith("rad"):
-        angles = np.rad2deg(angles)
+    angles, unit = _read_angles(angles_ds, angles_ds.name)
     if data.ndim != 3:
         raise DatasetError(
             f"NXtomo {data.name} must be (frames, rows, cols), got shape {data.shape}"
@@ -274,6 +341,7 @@ def _open_nxtomo(
             f"rotation_angle {len(angles)}"
         )
     proj = np.nonzero(keys == 0)[0]
+    _check_finite_angles(angles[proj], angles_ds.name, unit)  # flats/darks may carry NaN angles
     flats = np.nonzero(keys == 1)[0]
     darks = np.nonzero(keys == 2)[0]
     if (len(flats) == 0) != (len(darks) == 0):
@@ -356,14 +424,33 @@ def _check_shape(spec: GeometrySpec, shape: tuple[int, ...], src: _Source) -> No
             f"{src.data_name} has {rows} detector rows but the geometry is {spec.type} (needs 1)"
         )
     if tuple(expected) != got:
+        stored = src.stored_shape or shape  # .npy: not the view with added axes
         raise DatasetError(
-            f"{src.data_name} shape {shape} disagrees with the {spec.type} geometry, "
+            f"{src.data_name} shape {stored} disagrees with the {spec.type} geometry, "
             f"which expects (angles, {'rows, cols' if len(expected) == 3 else 'det'}) = {expected}"
         )
     if src.angles_deg is not None and len(src.angles_deg) != n_angles:
         raise DatasetError(
             f"{src.data_name} has {n_angles} projections but {len(src.angles_deg)} angles"
         )
+
+
+def _shape_and_spec(
+    src: _Source, geometry: dict[str, Any] | str | GeometrySpec | None
+) -> tuple[_Source, tuple[int, ...], GeometrySpec, str]:
+    """The source laid out for its geometry, its (…bins, angles, rows, cols) shape, the geometry
+    and where it came from; the shape is checked against the geometry."""
+    shape = _frames_shape(src)
+    if len(shape) not in (3, 4):
+        raise DatasetError(
+            f"{src.data_name} must be (angles, rows, cols) or (bins, angles, rows, cols), "
+            f"got {src.stored_shape or shape}"
+        )
+    spec, source_of_geometry = _select_spec(src, shape, geometry)
+    src = _fit_npy_layout(src, spec)
+    shape = _frames_shape(src)
+    _check_shape(spec, shape, src)
+    return src, shape, spec, source_of_geometry
 
 
 # ----------------------------------------------------------------------------- reading
@@ -378,19 +465,54 @@ def _read_frames(src: _Source, rows: tuple[int, int] | None) -> np.ndarray:
     return np.asarray(src.data[..., r0:r1, :])
 
 
+def _field_stack(src: _Source, ref: Any, rows: tuple[int, int] | None) -> np.ndarray:
+    """The flat or dark frames (…bins, frames, rows, cols) restricted to ``rows``, float64."""
+    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
+    if isinstance(ref, tuple):  # NXtomo frame indices
+        return np.asarray(src.data[ref[1].tolist(), r0:r1, :], dtype=np.float64)
+    arr = np.asarray(ref[..., r0:r1, :], dtype=np.float64)
+    if arr.ndim == src.data.ndim - 1:  # a single frame without a frames axis
+        return arr[..., None, :, :]
+    return arr
+
+
+def _field_name(src: _Source, which: str) -> str:
+    if src.format == "nxtomo":
+        kind, key = ("flat", 1) if which == "white" else ("dark", 2)
+        return f"{src.data_name} {kind} stack (image_key {key})"
+    return f"/exchange/data_{which}"
+
+
 def _read_field(src: _Source, which: str, rows: tuple[int, int] | None) -> np.ndarray | None:
-    """Mean flat or dark field over its frames, (…bins, rows, cols) float64."""
+    """Mean flat or dark field over its frames, (…bins, rows, cols) float64.
+
+    Checked here rather than in ``algorithms.preprocessing`` (which stays pure and cannot name
+    the dataset): one NaN pixel would silently become a dead column of the reconstruction and an
+    empty stack averages to NaN.
+    """
     ref = src.white if which == "white" else src.dark
     if ref is None:
         return None
-    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
-    if isinstance(ref, tuple):  # NXtomo frame indices
-        arr = np.asarray(src.data[ref[1].tolist(), r0:r1, :], dtype=np.float64)
-        return arr.mean(axis=0)
-    arr = np.asarray(ref[..., r0:r1, :], dtype=np.float64)
-    if arr.ndim == src.data.ndim - 1:  # a single frame without a frames axis
-        return arr
-    return arr.mean(axis=-3)
+    stack = _field_stack(src, ref, rows)
+    name = _field_name(src, which)
+    if stack.shape[-3] == 0:
+        raise DatasetError(f"{name} holds no {'flat' if which == 'white' else 'dark'} frames")
+    bad = int(stack.size - np.count_nonzero(np.isfinite(stack)))
+    if bad:
+        raise DatasetError(f"{name} contains NaN or Inf values ({bad} of {stack.size} values)")
+    return stack.mean(axis=-3)
+
+
+def _inspect_fields(src: _Source) -> None:
+    """Flats and darks checked whole when small (they usually are), otherwise on the leading
+    detector rows that fit in ``INSPECT_FIELD_BYTES``; ``load_dataset`` checks all it reads."""
+    n_rows, n_cols = int(src.data.shape[-2]), int(src.data.shape[-1])
+    for which, ref in (("white", src.white), ("dark", src.dark)):
+        if ref is None:
+            continue
+        frames = len(ref[1]) if isinstance(ref, tuple) else int(np.prod(ref.shape[:-2]))
+        rows = INSPECT_FIELD_BYTES // max(1, frames * n_cols * 8)
+        _read_field(src, which, (0, int(min(n_rows, max(1, rows)))))
 
 
 def _flat_dark_log(raw: np.ndarray, white: np.ndarray, dark: np.ndarray) -> np.ndarray:
@@ -538,18 +660,12 @@ def _load(
     center_offset: float | None,
 ) -> Dataset:
     _check_dtype(np.dtype(src.data.dtype), src.data_name)
-    shape = _frames_shape(src)
+    src, shape, spec, source_of_geometry = _shape_and_spec(src, geometry)
     spectral = len(shape) == 4
-    if len(shape) not in (3, 4):
-        raise DatasetError(
-            f"{src.data_name} must be (angles, rows, cols) or (bins, angles, rows, cols), got {shape}"
-        )
     if spectral and src.energies_kev is not None and len(src.energies_kev) != shape[0]:
         raise DatasetError(
             f"/exchange/energy_kev has {len(src.energies_kev)} bins but the data have {shape[0]}"
         )
-    spec, source_of_geometry = _select_spec(src, shape, geometry)
-    _check_shape(spec, shape, src)
     slab = _validate_rows(rows, shape[-2])
     if slab is not None and spec.type != "parallel3d":
         raise DatasetError(f"a rows slab needs a parallel3d geometry, not {spec.type}")
@@ -559,8 +675,8 @@ def _load(
     bound = max_dataset_bytes() if max_bytes is None else int(max_bytes)
     if nbytes > bound:
         raise DatasetError(
-            f"{src.data_name} is too large: {nbytes / 1e9:.2f} GB to read, the bound is "
-            f"{bound / 1e9:.2f} GB (read a rows slab or raise {MAX_BYTES_ENV})"
+            f"{src.data_name} is too large: {_format_bytes(nbytes)} to read, the bound is "
+            f"{_format_bytes(bound)} (read a rows slab or raise {MAX_BYTES_ENV})"
         )
     raw = _read_frames(src, slab)
     white, dark = _read_field(src, "white", slab), _read_field(src, "dark", slab)
@@ -570,14 +686,14 @@ def _load(
                 f"flat/dark fields of shape {white.shape}/{dark.shape} do not match frames "
                 f"{raw.shape[-2:]}"
             )
+        _check_finite(raw, src.data_name)  # before -log, which would clip a NaN to a finite value
         data = _flat_dark_log(raw, white, dark)
         preprocessed = True
     else:
-        data = raw.astype(np.float32, copy=False)
+        # A .npy memmap is read-only: copy it, so the arrays handed on are ordinary and writable.
+        data = raw.astype(np.float32, copy=not raw.flags.writeable)
         preprocessed = False
-    if not np.all(np.isfinite(data)):
-        bad = int(np.size(data) - np.count_nonzero(np.isfinite(data)))
-        raise DatasetError(f"{src.data_name} contains {bad} NaN or Inf values")
+    _check_finite(data, src.data_name)
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
     offset_used: float | None = None
@@ -622,23 +738,21 @@ def inspect_dataset(
     """Cheap validation without reading the data: ``{format, shape, dtype, geometry, kind}``.
 
     Checks the format, the datasets, dtype, shape against the geometry, the angle list, the size
-    bound, and NaN/Inf in the first, middle and last projection (the full check happens at load).
+    bound, NaN/Inf in the first, middle and last projection, and NaN/Inf or an empty stack in the
+    flats and darks (whole up to ``INSPECT_FIELD_BYTES``); the full check happens at load.
     ``geometry`` is the JSON that will be used (``"auto"`` left unresolved).
     """
     p = Path(path)
     src = _open_source(p, nxtomo_paths)
     try:
         _check_dtype(np.dtype(src.data.dtype), src.data_name)
-        shape = _frames_shape(src)
-        if len(shape) not in (3, 4):
-            raise DatasetError(f"{src.data_name} must be (angles, rows, cols), got {shape}")
-        spec, source_of_geometry = _select_spec(src, shape, geometry)
-        _check_shape(spec, shape, src)
+        src, shape, spec, source_of_geometry = _shape_and_spec(src, geometry)
         nbytes = int(np.prod(shape)) * max(4, np.dtype(src.data.dtype).itemsize)
         bound = max_dataset_bytes() if max_bytes is None else int(max_bytes)
         if nbytes > bound:
             raise DatasetError(
-                f"{src.data_name} is too large: {nbytes / 1e9:.2f} GB, the bound is {bound / 1e9:.2f} GB"
+                f"{src.data_name} is too large: {_format_bytes(nbytes)}, "
+                f"the bound is {_format_bytes(bound)}"
             )
         n = shape[-3]
         for k in sorted({0, n // 2, n - 1}):
@@ -650,6 +764,7 @@ def inspect_dataset(
             )
             if not np.all(np.isfinite(frame)):
                 raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
+        _inspect_fields(src)
         out_shape = list(shape)
         if spec.type in ("parallel2d", "fan2d"):
             out_shape = [*shape[:-2], shape[-1]]

@@ -19,7 +19,7 @@ from service.errors import Problem, validation_errors
 from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import DatasetList, DatasetPublic, DatasetRegister
 from service.settings import SettingsDep
-from service.uploads import check_declared_length, receive_multipart, receive_raw, safe_filename
+from service.uploads import check_declared_length, receive_multipart, receive_raw, stored_name
 from workers.store import PageTokenError
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
@@ -106,7 +106,7 @@ async def create_dataset(
             raise Problem(
                 422, "the uploaded file is empty", errors=[{"field": "file", "message": "empty"}]
             )
-        final = folder / safe_filename(got.filename)
+        final = folder / stored_name(got.filename, part)
         part.replace(final)
     except BaseException:
         discard(storage, dataset_id)

@@ -20,7 +20,7 @@ from service.datasets_service import finalize_dataset, new_dataset_dir, parse_ge
 from service.deps import StorageDep, StoreDep
 from service.errors import Problem
 from service.settings import SettingsDep
-from service.uploads import safe_filename
+from service.uploads import stored_name
 from workers.storage import Storage
 from workers.store import new_id
 
@@ -175,7 +175,7 @@ async def tus_patch(
     headers = {"Tus-Resumable": TUS_VERSION, "Upload-Offset": str(current)}
     if current == length:
         dataset_id, folder = new_dataset_dir(storage)
-        final = folder / safe_filename(meta["metadata"].get("filename", "data.h5"))
+        final = folder / stored_name(meta["metadata"].get("filename", "data.h5"), path)
         os.replace(path, final)
         _meta_path(storage, upload_id).unlink(missing_ok=True)
         row = await finalize_dataset(

@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from algorithms.geometry import Cone3D, Fan2D, Parallel2D, Parallel3D, VolumeGrid
 from algorithms.geometry_schema import geometry_from_json, geometry_to_json, parse_geometry
+from algorithms.io.gltf import UNIT_TO_METRES
 
 EXAMPLES = {
     "parallel2d": {
@@ -105,6 +106,8 @@ BAD = [
     ({"version": 2}, "version"),
     ({"colour": "red"}, "colour"),
     ({"type": "helical"}, "type"),
+    ({"units": "furlong"}, "units"),
+    ({"units": ""}, "units"),
 ]
 
 
@@ -114,6 +117,19 @@ def test_contradictory_geometry_is_rejected_naming_the_field(change: dict, field
     with pytest.raises(ValidationError) as info:
         parse_geometry(data)
     assert field.split(".")[-1] in str(info.value)
+
+
+@pytest.mark.parametrize("units", [*UNIT_TO_METRES, "MM", " cm "])
+def test_every_length_unit_of_the_mesh_writer_is_accepted(units: str) -> None:
+    spec = parse_geometry({**EXAMPLES["parallel2d"], "units": units})
+    assert spec.to_geometry().units == units
+
+
+def test_unknown_unit_is_rejected_naming_units_and_the_known_ones() -> None:
+    with pytest.raises(ValidationError) as info:
+        parse_geometry({**EXAMPLES["parallel2d"], "units": "furlong"})
+    (error,) = info.value.errors()
+    assert error["loc"] == ("units",) and "furlong" in error["msg"] and "mm" in error["msg"]
 
 
 def test_fan_geometry_needs_both_distances() -> None:

@@ -1,6 +1,7 @@
 """Dataset readers: formats, geometry precedence, flat/dark, slabs, auto centre, and every error."""
 
 import json
+import warnings
 from pathlib import Path
 
 import h5py
@@ -224,3 +225,177 @@ def test_auto_centre_on_a_limited_arc_uses_the_centre_of_mass_fit(tmp_path: Path
     ds = load_dataset(tmp_path / "l.h5")
     assert ds.meta["center_offset_method"] == "centre-of-mass"
     assert abs(ds.meta["center_offset_used"] + 1.5) < 0.5
+
+
+# ------------------------------------------------------------------ flats, darks and angles
+def _raw_exchange(path: Path, white: np.ndarray, dark: np.ndarray) -> None:
+    counts = np.full((len(THETA), 1, 16), 500.0, np.float32)
+    write_data_exchange(path, counts, THETA, white=white, dark=dark)
+
+
+@pytest.mark.parametrize("which", ["white", "dark"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_error_nan_inf_in_exchange_flat_or_dark(tmp_path: Path, which: str, bad: float) -> None:
+    fields = {"white": np.full((3, 1, 16), 1000.0), "dark": np.full((2, 1, 16), 10.0)}
+    fields[which][1, 0, 5] = bad
+    _raw_exchange(tmp_path / "r.h5", fields["white"], fields["dark"])
+    match = rf"/exchange/data_{which} contains NaN or Inf values"
+    with pytest.raises(DatasetError, match=match):
+        load_dataset(tmp_path / "r.h5")
+    with pytest.raises(DatasetError, match=match):
+        inspect_dataset(tmp_path / "r.h5")
+
+
+@pytest.mark.parametrize("which", ["flats", "darks"])
+def test_error_nan_in_nxtomo_flat_or_dark(tmp_path: Path, which: str) -> None:
+    frames = {"flats": np.full((3, 1, 16), 1000.0), "darks": np.full((2, 1, 16), 10.0)}
+    frames[which][0, 0, 0] = np.nan
+    counts = np.full((len(THETA), 1, 16), 500.0)
+    write_nxtomo(tmp_path / "n.nxs", counts, THETA, **frames)
+    key = 1 if which == "flats" else 2
+    match = rf"{which[:-1]} stack \(image_key {key}\) contains NaN or Inf values"
+    with pytest.raises(DatasetError, match=match):
+        load_dataset(tmp_path / "n.nxs")
+    with pytest.raises(DatasetError, match=match):
+        inspect_dataset(tmp_path / "n.nxs")
+
+
+def test_inspect_samples_large_flats_within_its_bound(tmp_path: Path, monkeypatch) -> None:
+    import algorithms.io.datasets as datasets
+
+    white = np.full((3, 4, 16), 1000.0)
+    white[:, 3, :] = np.nan  # only in the last detector row
+    counts = np.full((len(THETA), 4, 16), 500.0, np.float32)
+    write_data_exchange(tmp_path / "r.h5", counts, THETA, white=white, dark=np.zeros((2, 4, 16)))
+    monkeypatch.setattr(datasets, "INSPECT_FIELD_BYTES", 3 * 16 * 8)  # one row of the flats
+    assert inspect_dataset(tmp_path / "r.h5")["raw"]  # the sample misses it...
+    with pytest.raises(DatasetError, match="data_white contains NaN"):
+        load_dataset(tmp_path / "r.h5")  # ...the load never does
+
+
+@pytest.mark.parametrize("which,kind", [("white", "flat"), ("dark", "dark")])
+def test_error_empty_flat_or_dark_stack(tmp_path: Path, which: str, kind: str) -> None:
+    fields = {"white": np.full((3, 1, 16), 1000.0), "dark": np.full((2, 1, 16), 10.0)}
+    fields[which] = np.zeros((0, 1, 16))
+    _raw_exchange(tmp_path / "r.h5", fields["white"], fields["dark"])
+    match = rf"/exchange/data_{which} holds no {kind} frames"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no mean of an empty stack
+        with pytest.raises(DatasetError, match=match):
+            load_dataset(tmp_path / "r.h5")
+    with pytest.raises(DatasetError, match=match):
+        inspect_dataset(tmp_path / "r.h5")
+
+
+def test_error_flat_that_is_not_a_frame_stack(tmp_path: Path) -> None:
+    _raw_exchange(tmp_path / "r.h5", np.ones((2, 1, 16)), np.zeros((2, 1, 16)))
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        del f["exchange/data_white"]
+        f["exchange/data_white"] = np.ones(16)
+    with pytest.raises(DatasetError, match=r"/exchange/data_white has shape \(16,\)"):
+        inspect_dataset(tmp_path / "r.h5")
+
+
+def test_error_nan_in_raw_float_projections(tmp_path: Path) -> None:
+    counts = np.full((len(THETA), 1, 16), 500.0, np.float32)
+    counts[4, 0, 2] = np.nan  # -log would clip it to a finite value and hide it
+    write_data_exchange(
+        tmp_path / "r.h5", counts, THETA, white=np.full((2, 1, 16), 1e3), dark=np.zeros((2, 1, 16))
+    )
+    with pytest.raises(DatasetError, match="/exchange/data contains 1 NaN or Inf values"):
+        load_dataset(tmp_path / "r.h5")
+
+
+@pytest.mark.parametrize(
+    "theta",
+    [np.array([b"a", b"b"] * 6), np.array(["0"] * 12, dtype=h5py.string_dtype())],
+    ids=["bytes", "strings"],
+)
+def test_error_non_numeric_exchange_theta(tmp_path: Path, rng, theta: np.ndarray) -> None:
+    with h5py.File(tmp_path / "t.h5", "w") as f:
+        f["exchange/data"] = _sino(rng)
+        f["exchange/theta"] = theta
+    for read in (load_dataset, inspect_dataset):
+        with pytest.raises(DatasetError, match=r"/exchange/theta must hold numbers \(degrees\)"):
+            read(tmp_path / "t.h5")
+
+
+def test_error_non_finite_angles(tmp_path: Path, rng: np.random.Generator) -> None:
+    theta = THETA.copy()
+    theta[3] = np.nan
+    write_data_exchange(tmp_path / "t.h5", _sino(rng), theta)
+    with pytest.raises(DatasetError, match=r"/exchange/theta must hold numbers.*NaN or Inf"):
+        load_dataset(tmp_path / "t.h5")
+    angles = THETA.copy()
+    angles[0] = np.inf
+    write_nxtomo(tmp_path / "n.nxs", _sino(rng), angles)
+    with pytest.raises(DatasetError, match=r"rotation_angle must hold numbers.*NaN or Inf"):
+        inspect_dataset(tmp_path / "n.nxs")
+
+
+def test_nxtomo_flat_angles_may_be_nan(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_nxtomo(
+        tmp_path / "n.nxs", _sino(rng), THETA, flats=np.ones((2, 1, 16)), darks=np.zeros((2, 1, 16))
+    )
+    with h5py.File(tmp_path / "n.nxs", "a") as f:
+        rot = f["entry/sample/rotation_angle"]
+        rot[:4] = np.nan  # angles of flats and darks mean nothing
+    assert load_dataset(tmp_path / "n.nxs").data.shape == (12, 16)
+
+
+def test_error_non_numeric_nxtomo_rotation_angle(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_nxtomo(tmp_path / "n.nxs", _sino(rng), THETA)
+    with h5py.File(tmp_path / "n.nxs", "a") as f:
+        del f["entry/sample/rotation_angle"]
+        f["entry/sample/rotation_angle"] = np.array([b"x"] * len(THETA))
+    with pytest.raises(DatasetError, match=r"rotation_angle must hold numbers \(degrees\)"):
+        load_dataset(tmp_path / "n.nxs")
+
+
+@pytest.mark.parametrize("units", ["rad", "radian", "radians", b"rad"])
+def test_exchange_theta_units_rad_is_converted(tmp_path: Path, rng, units: str | bytes) -> None:
+    write_data_exchange(tmp_path / "r.h5", _sino(rng), np.deg2rad(THETA))
+    with h5py.File(tmp_path / "r.h5", "a") as f:
+        f["exchange/theta"].attrs["units"] = units
+    ds = load_dataset(tmp_path / "r.h5")
+    np.testing.assert_allclose(np.rad2deg(ds.geometry.angles_array()), THETA, atol=1e-9)
+    info = inspect_dataset(tmp_path / "r.h5")
+    np.testing.assert_allclose(info["geometry"]["angles_deg"], THETA, atol=1e-9)
+
+
+# ------------------------------------------------------------------ .npy layouts and messages
+def test_npy_single_sinogram_in_the_exchange_layout(tmp_path: Path, rng) -> None:
+    geo = geometry_to_json(default_geometry("parallel2d", size=16, angles=12))
+    write_npy_with_geometry(tmp_path / "s.npy", _sino(rng), geo)  # (angles, 1, cols)
+    ds = load_dataset(tmp_path / "s.npy")
+    assert ds.kind == "projections" and ds.data.shape == (12, 16)
+    assert ds.data.flags.writeable  # not the read-only memmap (torch warns on those)
+    assert inspect_dataset(tmp_path / "s.npy")["shape"] == [12, 16]
+    fan = {**geo, "type": "fan2d", "source_origin": 32.0, "origin_detector": 16.0}
+    assert load_dataset(tmp_path / "s.npy", geometry=fan).data.shape == (12, 16)
+    # a 3D array whose middle axis is the angles stays a spectral (bins, angles, det) stack
+    write_npy_with_geometry(tmp_path / "b.npy", rng.random((3, 12, 16)), geo)
+    spectral = load_dataset(tmp_path / "b.npy")
+    assert spectral.kind == "spectral" and spectral.data.shape == (3, 12, 16)
+    one_angle = geometry_to_json(default_geometry("parallel2d", size=16, angles=1))
+    write_npy_with_geometry(tmp_path / "o.npy", rng.random((3, 1, 16)), one_angle)
+    assert load_dataset(tmp_path / "o.npy").data.shape == (3, 1, 16)  # 3 bins, 1 angle
+
+
+@pytest.mark.parametrize("shape", [(12, 1, 20), (12, 20), (12, 5, 16)])
+def test_npy_shape_errors_quote_the_stored_shape(tmp_path: Path, shape: tuple) -> None:
+    geo = geometry_to_json(default_geometry("parallel2d", size=16, angles=12))
+    write_npy_with_geometry(tmp_path / "w.npy", np.zeros(shape, np.float32), geo)
+    match = rf"w\.npy shape \({', '.join(map(str, shape))}\) disagrees"
+    with pytest.raises(DatasetError, match=match):
+        load_dataset(tmp_path / "w.npy")
+    with pytest.raises(DatasetError, match=match):
+        inspect_dataset(tmp_path / "w.npy")
+
+
+def test_size_bound_message_uses_a_readable_unit(tmp_path: Path, rng: np.random.Generator) -> None:
+    write_data_exchange(tmp_path / "a.h5", _sino(rng, rows=4), THETA)  # 3072 bytes of float32
+    with pytest.raises(DatasetError, match=r"3\.07 kB to read, the bound is 512 bytes"):
+        load_dataset(tmp_path / "a.h5", max_bytes=512)
+    with pytest.raises(DatasetError, match=r"3\.07 kB, the bound is 2\.05 kB"):
+        inspect_dataset(tmp_path / "a.h5", max_bytes=2048)

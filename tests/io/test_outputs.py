@@ -1,6 +1,8 @@
 """Output artifacts: contract layout, attributes, atomicity, glb nodes and units."""
 
 import json
+import os
+import stat
 import struct
 from pathlib import Path
 
@@ -144,3 +146,28 @@ def test_mesh_units_and_bad_parts(tmp_path: Path) -> None:
         )
     with pytest.raises(ValueError):
         write_mesh_glb(tmp_path / "m.glb", [])
+
+
+@pytest.mark.parametrize("umask,mode", [(0o022, 0o644), (0o027, 0o640)], ids=["022", "027"])
+def test_written_files_get_the_mode_of_a_new_file(tmp_path: Path, umask: int, mode: int) -> None:
+    old = os.umask(umask)
+    try:
+        out = write_volume(tmp_path / "volume.h5", np.ones((4, 4)), GEO, "fbp", "1", {})
+        again = write_volume(out, np.zeros((4, 4)), GEO, "fbp", "1", {})  # replacing keeps it
+        js = write_json(tmp_path / "x.json", {"a": 1})
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(again.stat().st_mode) == mode
+    assert stat.S_IMODE(js.stat().st_mode) == mode
+
+
+def test_umask_is_read_without_proc(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    from algorithms.io import _atomic
+
+    monkeypatch.setattr(_atomic, "PROC_STATUS", tmp_path / "missing")
+    old = os.umask(0o077)
+    try:
+        assert _atomic.current_umask() == 0o077
+        assert os.umask(0o077) == 0o077  # and left as it was
+    finally:
+        os.umask(old)

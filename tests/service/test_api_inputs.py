@@ -409,3 +409,40 @@ def test_parameters_are_not_coerced_from_bools_or_strings(
     )
     body = assert_problem(response, 422, needle)
     assert body["errors"][0]["field"] == field
+
+
+def test_client_gone_mid_upload_is_an_ordinary_400(tmp_path: Path) -> None:
+    """Not an unhandled error with a traceback in the log; the partial file is not kept."""
+    import asyncio
+
+    from starlette.requests import ClientDisconnect
+
+    from service.errors import Problem
+    from service.uploads import receive_raw
+
+    class GoneClient:
+        headers: dict[str, str] = {}
+
+        async def stream(self) -> Any:
+            yield b"\x89HDF\r\n\x1a\n"
+            raise ClientDisconnect()
+
+    with pytest.raises(Problem) as caught:
+        asyncio.run(receive_raw(GoneClient(), tmp_path / "part", 1000))  # type: ignore[arg-type]
+    assert caught.value.status == 400 and "disconnected" in caught.value.detail
+
+
+def test_stored_name_follows_the_content(client: TestClient, tmp_path: Path) -> None:
+    """A .npy sent as x.h5 (or HDF5 sent as x.npy) is stored under the suffix its readers need."""
+    npy = tmp_path / "sino.npy"
+    np.save(npy, np.random.default_rng(2).random((8, 16), dtype=np.float32))
+    renamed = tmp_path / "sino.h5"
+    renamed.write_bytes(npy.read_bytes())
+    response = upload(client, renamed, geometry=geometry_2d())
+    assert response.status_code == 201, response.text
+    assert response.json()["filename"] == "sino.npy" and response.json()["shape"] == [8, 16]
+    hdf5_as_npy = tmp_path / "scan.npy"
+    hdf5_as_npy.write_bytes(write_dx(tmp_path / "scan.h5").read_bytes())
+    response = upload(client, hdf5_as_npy)
+    assert response.status_code == 201, response.text
+    assert response.json()["filename"] == "scan.h5"

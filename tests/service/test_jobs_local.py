@@ -147,6 +147,12 @@ def test_pagination_and_state_filter(shared: Any) -> None:
     all_succeeded = client.get("/v1/jobs", params={"state": "succeeded", "page_size": 200}).json()
     assert len(seen) == len(all_succeeded["items"])
     assert client.get("/v1/jobs", params={"state": "running"}).json()["items"] == []
+    # A token continues its own listing only: another filter or resource is a 400.
+    first = client.get("/v1/jobs", params={"page_size": 1, "state": "succeeded"}).json()
+    token = first["next_page_token"]
+    for url, query in (("/v1/jobs", {"state": "failed"}), ("/v1/jobs", {}), ("/v1/datasets", {})):
+        answer = client.get(url, params={**query, "page_token": token})
+        assert answer.status_code == 400 and "another listing" in answer.json()["detail"]
 
 
 def test_cancel_running_job_within_two_seconds(shared: Any) -> None:
