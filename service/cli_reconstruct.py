@@ -240,6 +240,8 @@ def main(args: argparse.Namespace) -> int:
             return _fail(f"cannot read {args.geometry}: {exc.strerror}")
         except json.JSONDecodeError as exc:
             return _fail(f"{args.geometry} is not valid JSON: {exc.msg} (line {exc.lineno})")
+        if not isinstance(geometry, dict):
+            return _fail(f"{args.geometry} must hold a geometry JSON object, not {geometry!r:.40}")
     try:
         rows = _parse_rows(args.rows)
         references = dict(parse_params(args.reference, option="--reference"))

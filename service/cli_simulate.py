@@ -145,6 +145,9 @@ def _geometry(args: argparse.Namespace, is3d: bool) -> Any:
         return geo
     kind = args.geometry_type or ("parallel3d" if is3d else "parallel2d")
     size = 128 if args.size is None else args.size
+    if args.arc is not None and not 0 < abs(args.arc) <= 360:
+        # 0 gives one repeated angle; beyond a full turn angles repeat: neither is a scan
+        raise ValueError(f"--arc must lie in (0, 360] degrees (or [-360, 0)), got {args.arc:g}")
     geo = default_geometry(kind, size=size, angles=args.angles, arc_deg=args.arc)
     if not args.center_offset:
         return geo

@@ -535,7 +535,10 @@ def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     mass = sino.sum(axis=1)
     keep = mass > 1e-9 * max(float(mass.max(initial=0.0)), 1e-300)
     if keep.sum() < 3:
-        raise DatasetError("cannot estimate the centre of rotation: the projections are empty")
+        raise DatasetError(
+            "cannot estimate the centre of rotation: it needs at least 3 projections with signal, "
+            f"got {int(keep.sum())} of {len(keep)}"
+        )
     u = np.arange(sino.shape[1]) - (sino.shape[1] - 1) / 2.0
     com = (sino[keep] @ u) / mass[keep]
     t = geometry.angles_array()[keep]

@@ -158,7 +158,9 @@ def core_shell(subdivisions: int = 5) -> list[MeshPart]:
 CORE_SHELL_ATTENUATIONS = {1: 1.0, 2: 2.5}  # shell (Ag-like), core (Au-like), per normalised unit
 
 
-def _provider(make_parts, attenuations):  # noqa: ANN001, ANN202
+def _provider(name, make_parts, attenuations, materials):  # noqa: ANN001, ANN202
+    """The simulate() provider of phantom ``name``; ``materials`` names labels 0, 1, ..."""
+
     def provide(request):  # noqa: ANN001, ANN202
         from algorithms.geometry import Cone3D, Parallel3D
         from algorithms.shape3d.raycast import raycast_mesh, voxelize
@@ -189,7 +191,8 @@ def _provider(make_parts, attenuations):  # noqa: ANN001, ANN202
             volume=mu[labels],
             labels=labels,
             attenuations=mu,
-            meta={"phantom": "shape3d", "volumes": {p.inside: float(p.volume) for p in parts}},
+            materials=tuple(materials),
+            meta={"phantom": name, "volumes": {p.inside: float(p.volume) for p in parts}},
         )
 
     return provide
@@ -197,8 +200,12 @@ def _provider(make_parts, attenuations):  # noqa: ANN001, ANN202
 
 PHANTOMS = {
     **{
-        f"mesh-{name}": _provider(lambda m=make: [m()], {1: 1.0})
+        f"mesh-{name}": _provider(
+            f"mesh-{name}", lambda m=make: [m()], {1: 1.0}, ("background", "object")
+        )
         for name, (make, _) in SINGLE_OBJECTS.items()
     },
-    "core-shell": _provider(core_shell, CORE_SHELL_ATTENUATIONS),
+    "core-shell": _provider(
+        "core-shell", core_shell, CORE_SHELL_ATTENUATIONS, ("background", "shell", "core")
+    ),
 }

@@ -203,6 +203,15 @@ def test_outputs_that_cannot_be_written_exit_2_before_any_work(
         ["simulate", "shepp_logan", "-o", str(tmp_path / "z.h5"), "--size", "0"], capsys
     )
     assert code == 2 and "size must be >= 4, got 0" in err
+    for arc in ("0", "720"):
+        argv = ["simulate", "ring", "-o", str(tmp_path / "a.h5"), "--arc", arc]
+        code, _, err = _run(argv, capsys)
+        assert code == 2 and "--arc must lie in (0, 360]" in err
+    null = tmp_path / "null.json"
+    null.write_text("null")
+    argv = ["reconstruct", str(dataset), "--algorithm", "fbp", "--geometry", str(null)]
+    code, _, err = _run([*argv, "-o", str(tmp_path / "o")], capsys)
+    assert code == 2 and "must hold a geometry JSON object" in err
 
 
 def test_usage_errors_are_one_line(capsys) -> None:

@@ -90,3 +90,22 @@ def test_fine_image_integrals_agree_with_analytic() -> None:
     approx = image_line_integrals(img, fine, geo, step=0.25)
     exact = simulate_dataset(ring(), geo).clean
     assert np.linalg.norm(approx - exact) / np.linalg.norm(exact) < 0.02
+
+
+def test_mesh_phantom_truth_names_its_phantom_and_materials(tmp_path) -> None:
+    import json
+
+    import h5py
+
+    from algorithms.io.exchange import write_simulated
+    from algorithms.simulate import SimulationRequest, default_geometry, simulate
+
+    geo = default_geometry("parallel3d", size=8, angles=4)
+    _, truth = write_simulated(
+        tmp_path / "c.h5", simulate("core-shell", SimulationRequest(geometry=geo))
+    )
+    with h5py.File(truth) as f:
+        names = [n.decode() if isinstance(n, bytes) else n for n in f["materials"][()]]
+        assert names == ["background", "shell", "core"]
+        assert len(names) == f["attenuations"].shape[0]
+        assert json.loads(f.attrs["meta"])["phantom"] == "core-shell"

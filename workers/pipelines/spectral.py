@@ -240,11 +240,18 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         energies, calibration.energy_kev, atol=0.05
     ):
         regions: list[dict[str, Any]] = []
-        decision = {
-            "decision": "abort",
-            "reason": f"the data's {energies.size} energy bins differ from the calibration's "
-            f"{calibration.energy_kev.size}",
-        }
+        if energies.shape != calibration.energy_kev.shape:
+            reason = (
+                f"the data's {energies.size} energy bins differ from the calibration's "
+                f"{calibration.energy_kev.size}"
+            )
+        else:
+            shift = float(np.max(np.abs(energies - calibration.energy_kev)))
+            reason = (
+                f"the data's energy bin centres differ from the calibration's "
+                f"(by up to {shift:.2f} keV)"
+            )
+        decision = {"decision": "abort", "reason": reason}
         labels = np.zeros(images.shape[1:], dtype=np.int32)
     else:
         regions, decision, labels = classify_scan(
