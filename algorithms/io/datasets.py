@@ -23,7 +23,6 @@ with h5py slicing. Every problem raises ``DatasetError`` naming it.
 from __future__ import annotations
 
 import json
-import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -608,9 +607,7 @@ def _slab_geometry(geometry: Geometry, rows: tuple[int, int]) -> Geometry:
         raise DatasetError(f"a rows slab needs a parallel3d geometry, not {geometry.type}")
     r0, r1 = rows
     vol = geometry.volume
-    if vol.shape[0] != geometry.det_rows or not math.isclose(
-        vol.voxel_size[0], geometry.det_spacing[0]
-    ):
+    if not geometry.one_slice_per_row:
         raise DatasetError(
             "a rows slab needs one volume slice per detector row (volume z == detector rows)"
         )

@@ -93,6 +93,10 @@ def tus_create(
     if not length_text.isdigit():
         raise Problem(400, "Upload-Length (a byte count) is required")
     length = int(length_text)
+    if length == 0:  # as for the other upload routes: nothing to store is bad data
+        raise Problem(
+            422, "the uploaded file is empty", errors=[{"field": "Upload-Length", "message": "0"}]
+        )
     if length > settings.max_upload_bytes:
         raise Problem(
             413, f"upload of {length} bytes exceeds the limit of {settings.max_upload_bytes} bytes"

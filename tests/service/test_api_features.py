@@ -198,6 +198,8 @@ def test_tus_bad_final_file_is_422_and_not_stored(client: TestClient, settings: 
     assert last.status_code == 415
     assert client.get("/v1/datasets").json()["items"] == []
     assert list((settings.data_dir / "datasets").iterdir()) == []
+    empty = client.post("/v1/uploads", headers=dict(TUS, **{"Upload-Length": "0"}))
+    assert empty.status_code == 422 and "empty" in empty.json()["detail"]  # as multipart and raw
 
 
 def test_retention_prunes_expired_artifacts(
