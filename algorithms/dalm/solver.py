@@ -63,6 +63,20 @@ class DALMResult:
 
 
 AUTO_GAP = np.deg2rad(30.0)  # a largest gap between views above this is a limited-angle scan
+WEDGE_REFERENCE_PX = 256  # grid size at which the (g/30 deg)^2 boost was tuned
+
+
+def wedge_boost(wedge: float, shape: tuple[int, ...]) -> float:
+    """Factor on the curve-length weight for a missing wedge ``wedge`` = g / 30 deg (>= 1).
+
+    (g/30)^2 on a 256 px grid, shrinking as (N/256)^2 on smaller ones, never below 1: the
+    curvature of a feature is larger in pixel units on a coarser grid, and the full boost wiped
+    out the small materials there (three_materials +-45 deg: 128 px min Dice 0 with it, 0.944 at
+    this rule; 96 px 0 / 0.91; +-60 deg at 64 px 0 / 0.93; docs/dalm.md). Above 256 px the
+    measured boost is kept.
+    """
+    relative = min(1.0, max(shape) / WEDGE_REFERENCE_PX)
+    return max(1.0, wedge**2 * relative**2)
 
 
 def largest_angle_gap(geometry: Parallel2D | Fan2D) -> float:
@@ -438,11 +452,11 @@ def dalm(
         # +-60 deg (docs/dalm.md), so auto no longer switches to the graph TV there
         init = "tv_image"
     # a missing wedge wider than AUTO_GAP: the length prior has to fill in the interfaces no ray
-    # grazes, so its weight grows with the square of the wedge; the stopping test compares
-    # displacements that contain lambda * curvature, so its tolerance shrinks by the same factor,
-    # and the prior's slow curvature flow gets a budget that grows with the wedge
+    # grazes, so its weight grows with the wedge (less on coarse grids, see wedge_boost); the
+    # interfaces the data do not fix settle slowly, so the stopping tolerance shrinks with the
+    # square of the wedge and the iteration budget grows with it
     wedge = max(gap, AUTO_GAP) / AUTO_GAP if params.wedge_lambda else 1.0
-    lam = params.lam * wedge**2
+    lam = params.lam * wedge_boost(wedge, shape)
     tol = params.tol / wedge**2
     max_iterations = int(round(params.max_iterations * wedge))
     weights: tuple[float | None, ...] = tuple(params.tv_weights) if init == "tv_image" else (None,)

@@ -156,6 +156,33 @@ def test_limited_angle_rule_scales_the_budget_with_the_missing_wedge():
     assert len(ruled.convergence) == round(4 * 93 / 30)
 
 
+def test_wedge_boost_is_full_at_256_px_and_shrinks_on_coarser_grids():
+    from algorithms.dalm.solver import wedge_boost
+
+    assert wedge_boost(3.0, (256, 256)) == pytest.approx(9.0)  # +-45 deg, as tuned
+    assert wedge_boost(3.0, (512, 512)) == pytest.approx(9.0)  # not extrapolated upwards
+    assert wedge_boost(3.0, (128, 128)) == pytest.approx(2.25)
+    assert wedge_boost(2.0, (64, 64)) == 1.0  # never below the full-scan weight
+    assert wedge_boost(1.0, (256, 256)) == 1.0
+
+
+def test_limited_angle_on_a_coarse_grid_keeps_every_material():
+    """64 px, +-60 deg: the full 256 px wedge boost erased both inner materials (min Dice 0)."""
+    from algorithms.phantoms.materials import material_phantoms
+
+    n = 64
+    geometry = Parallel2D(
+        angles=tuple(np.deg2rad(np.linspace(-60, 60, 30, endpoint=False))),
+        det_count=n,
+        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
+    )
+    sim = simulate_dataset(material_phantoms()["three_materials"], geometry, noise=0.01, seed=3)
+    assert sim.data is not None and sim.labels is not None
+    result = dalm(sim.data, geometry, DALMParams(materials=4, tv_weights=(0.003,)))
+    labels = result.alm.rasterize((n, n))
+    assert min(dice(labels, sim.labels, k) for k in (1, 2, 3)) > 0.8
+
+
 def test_multi_start_keeps_the_start_of_lowest_energy():
     """init=tv_image runs once per TV weight and keeps the lowest final energy (eq. 3); each
     start's result is the single-start run with that weight."""
