@@ -61,7 +61,7 @@ class DALMParams(AlgorithmParams):
 ENTRIES = [
     AlgorithmEntry(
         name="dalm",
-        version="1.1.0",
+        version="1.2.0",
         summary="DALM: multi-material 2D segmentation from the sinogram with topology changes",
         params=DALMParams,
         pipeline="workers.pipelines.dalm:run",
