@@ -89,19 +89,39 @@ def _parse_param(text: str) -> tuple[str, Any]:
         return key, raw
 
 
+def _submit_input_error(args: argparse.Namespace) -> str | None:
+    """What makes the request unusable before anything is sent, or None."""
+    if not args.file and not args.dataset:
+        return "give FILE or --dataset ID"
+    if args.file and not Path(args.file).is_file():
+        return f"{args.file} does not exist or is not a file"
+    if not str(args.server).startswith(("http://", "https://")):
+        return f"--server {args.server!r} must be an http:// or https:// URL"
+    if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
+        return f"-o {args.output} exists and is not a folder"
+    return None
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
+    import httpx
+
     from service.client import ApiError, Client
+
+    def fail(message: str, code: int) -> int:
+        print(f"tomoseg submit: {message}", file=sys.stderr)
+        return code
 
     try:
         params = dict(_parse_param(p) for p in args.param or [])
         geometry = json.loads(Path(args.geometry).read_text()) if args.geometry else None
     except (ValueError, OSError) as exc:
-        print(f"tomoseg submit: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if not args.file and not args.dataset:
-        print("tomoseg submit: give FILE or --dataset ID", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return fail(str(exc), EXIT_BAD_INPUT)
+    problem = _submit_input_error(args)
+    if problem:
+        return fail(problem, EXIT_BAD_INPUT)
     api_key = args.api_key or os.environ.get("TOMOSEG_API_KEY")
+    base = args.server.rstrip("/")
+    job: dict[str, Any] | None = None
     with Client(args.server, api_key=api_key) as client:
         try:
             if args.dataset:
@@ -111,29 +131,38 @@ def cmd_submit(args: argparse.Namespace) -> int:
             else:
                 dataset = client.upload(args.file, geometry=geometry)
             job = client.submit(dataset["id"], args.algorithm, params)
-            print(f"job {job['id']} {job['state']} (dataset {dataset['id']})", flush=True)
+            print(f"job {job['id']} {job['state']} (dataset {dataset['id']})", file=sys.stderr)
+            summary: dict[str, Any] = {"job": job["id"], "dataset": dataset["id"]}
             if not args.wait:
+                print(
+                    json.dumps(
+                        summary | {"state": job["state"], "url": f"{base}/v1/jobs/{job['id']}"}
+                    )
+                )
                 return EXIT_OK
             job = _wait_with_bar(client, job["id"])
+            if job["state"] != "succeeded":
+                error = (job.get("error") or {}).get("message", "")
+                print(json.dumps(summary | {"state": job["state"], "error": error}))
+                return fail(f"job {job['id']} {job['state']}: {error}", EXIT_FAILURE)
+            artifacts = []
+            for art in client.artifacts(job["id"]):
+                entry = {"name": art["name"], "size": art["size"], "url": f"{base}{art['href']}"}
+                if args.output:
+                    Path(args.output).mkdir(parents=True, exist_ok=True)
+                    target = client.download(
+                        job["id"], art["name"], Path(args.output) / art["name"]
+                    )
+                    entry["path"] = str(target.resolve())
+                artifacts.append(entry)
         except ApiError as exc:
-            print(f"tomoseg submit: {exc}", file=sys.stderr)
-            return EXIT_BAD_INPUT if 400 <= exc.status < 500 else EXIT_FAILURE
+            return fail(str(exc), EXIT_BAD_INPUT if 400 <= exc.status < 500 else EXIT_FAILURE)
+        except httpx.TransportError as exc:
+            return fail(f"cannot reach {base}: {type(exc).__name__}: {exc}", EXIT_FAILURE)
         except KeyboardInterrupt:
-            return EXIT_FAILURE
-        if job["state"] != "succeeded":
-            print(
-                f"job {job['id']} {job['state']}: {(job.get('error') or {}).get('message', '')}",
-                file=sys.stderr,
-            )
-            return EXIT_FAILURE
-        base = args.server.rstrip("/")
-        for art in client.artifacts(job["id"]):
-            print(f"{art['name']}\t{art['size']}\t{base}{art['href']}")
-            if args.output:
-                Path(args.output).mkdir(parents=True, exist_ok=True)
-                client.download(job["id"], art["name"], Path(args.output) / art["name"])
-        if args.output:
-            print(f"artifacts saved in {Path(args.output).resolve()}")
+            running = f"; job {job['id']} goes on on the server" if job else ""
+            return fail(f"interrupted{running}", EXIT_FAILURE)
+    print(json.dumps(summary | {"state": "succeeded", "artifacts": artifacts}))
     return EXIT_OK
 
 

@@ -219,11 +219,27 @@ class Client:
         timeout: float = 3600.0,
         poll: float = 0.5,
         on_progress: Callable[[dict[str, Any]], None] | None = None,
+        reconnect_s: float = 120.0,
     ) -> dict[str, Any]:
-        """Poll until the job is final; returns the job."""
+        """Poll until the job is final; returns the job.
+
+        A server that cannot be reached (restarting, say) is polled again for up to
+        ``reconnect_s`` seconds in a row before the transport error is raised: the job's record
+        lives in the server's store, so the wait resumes where it was.
+        """
         deadline = time.monotonic() + timeout
+        unreachable_since: float | None = None
         while True:
-            job = self.job(job_id)
+            try:
+                job = self.job(job_id)
+            except httpx.TransportError:
+                now = time.monotonic()
+                unreachable_since = unreachable_since or now
+                if now - unreachable_since > reconnect_s or now > deadline:
+                    raise
+                time.sleep(min(5.0, max(poll, 1.0)))
+                continue
+            unreachable_since = None
             if on_progress is not None:
                 on_progress(job)
             if job["state"] in FINAL:

@@ -38,6 +38,7 @@ def job_public(row: JobRow, storage: Storage) -> JobPublic:
         dataset_id=row.dataset_id,
         queue=row.queue,
         attempts=row.attempts,
+        runs=row.runs or 0,
         artifacts=links,
         error=row.error,
         summary=row.summary,

@@ -108,6 +108,7 @@ class JobPublic(BaseModel):
     dataset_id: str | None
     queue: str
     attempts: int
+    runs: int = Field(0, description="completed pipeline runs: 1 for a job that ran exactly once")
     artifacts: list[ArtifactLink]
     error: dict[str, Any] | None
     summary: dict[str, Any] | None

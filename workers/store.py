@@ -417,6 +417,13 @@ class Store:
                 return "missing"
             if row.state in FINAL_STATES:
                 return "final"
+            lease_live = row.state in ("running", "cancelling") and (
+                row.lease_expires is not None and (as_utc(row.lease_expires) or now) >= now
+            )
+            if lease_live:
+                # a duplicate delivery while the run is healthy, whatever its attempt count:
+                # only a claimable job (queued, or its lease lapsed) can run out of attempts
+                return "leased"
             if row.attempts >= max_attempts:
                 return "exhausted"
             return "leased"

@@ -347,3 +347,23 @@ def test_cancel_slab_parent_with_no_running_slab_ends_cancelled(settings: Settin
     store.request_cancel(parent.id)
     assert store.get_job(parent.id).state == "cancelled"  # type: ignore[union-attr]
     assert store.get_job(children[1].id).state == "cancelled"  # type: ignore[union-attr]
+
+
+def test_duplicate_delivery_on_the_last_attempt_leaves_the_healthy_run_alone(
+    settings: Settings,
+) -> None:
+    """A second copy of the message while the final attempt runs is 'leased', not 'exhausted'."""
+    from workers.store import JobRow, Store, new_id
+
+    store = Store(settings.store_url)
+    job = JobRow(id=new_id("job"), algorithm="sleep", algorithm_version="1", params={}, progress={})
+    store.add_job(job)
+    for _ in range(3):  # two workers died; the third attempt is running now
+        store.requeue(job.id, "worker lost", only_expired=False)
+        assert store.claim(job.id, "w:1:1", lease_seconds=60, max_attempts=3) == "claimed"
+    assert store.claim(job.id, "w:2:1", lease_seconds=60, max_attempts=3) == "leased"
+    row = store.get_job(job.id)
+    assert row is not None and row.state == "running" and row.lease_owner == "w:1:1"
+    # Once that run's lease lapses too, the job has used its attempts.
+    store.requeue(job.id, "worker lost", only_expired=False)
+    assert store.claim(job.id, "w:2:1", lease_seconds=60, max_attempts=3) == "exhausted"

@@ -50,3 +50,61 @@ def test_api_keys_are_stored_hashed() -> None:
     assert digest == hash_key(key) and key not in digest and len(digest) == 64
     with pytest.raises(ValueError):
         ApiKeySpec(name="x", sha256=key)  # a plain key is not accepted as a hash
+
+
+def _submit_args(tmp_path, *extra: str):  # noqa: ANN202
+    return build_parser().parse_args(["submit", *extra, "--algorithm", "fbp"])
+
+
+def test_submit_bad_input_is_one_line_exit_2(tmp_path, capsys: pytest.CaptureFixture) -> None:
+    existing = tmp_path / "scan.h5"
+    existing.write_bytes(b"x")
+    cases = [
+        ([str(tmp_path / "missing.h5")], "does not exist"),
+        ([str(existing), "--server", "not-a-url"], "must be an http"),
+        ([str(existing), "-o", str(existing)], "is not a folder"),
+    ]
+    for argv, needle in cases:
+        assert cmd_submit(_submit_args(tmp_path, *argv)) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.strip().splitlines()) == 1
+
+
+def test_submit_to_a_server_that_is_down_is_one_line_exit_1(
+    tmp_path, capsys: pytest.CaptureFixture
+) -> None:
+    import socket
+
+    with socket.socket() as sock:  # a port with nobody listening
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    scan = tmp_path / "scan.h5"
+    scan.write_bytes(b"x")
+    code = cmd_submit(_submit_args(tmp_path, str(scan), "--server", f"http://127.0.0.1:{port}"))
+    err = capsys.readouterr().err
+    assert code == 1 and "cannot reach" in err and "Traceback" not in err
+
+
+def test_wait_rides_out_a_server_restart() -> None:
+    """Connection errors while polling are retried; the job's record outlives the restart."""
+    import httpx
+
+    from service.client import Client
+
+    answers = iter(["down", "down", "running", "down", "succeeded"])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        state = next(answers)
+        if state == "down":
+            raise httpx.ConnectError("connection refused", request=request)
+        return httpx.Response(200, json={"id": "job_1", "state": state, "progress": {}})
+
+    with Client("http://api", transport=httpx.MockTransport(handler)) as client:
+        assert client.wait("job_1", poll=0.0, reconnect_s=30)["state"] == "succeeded"
+
+    def refuse(request: httpx.Request) -> httpx.Response:
+        raise httpx.ConnectError("connection refused", request=request)
+
+    with Client("http://api", transport=httpx.MockTransport(refuse)) as client:
+        with pytest.raises(httpx.ConnectError):  # gone for longer than reconnect_s
+            client.wait("job_1", poll=0.0, reconnect_s=0.0)

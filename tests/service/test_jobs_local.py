@@ -220,7 +220,7 @@ def test_killed_local_worker_process_is_recovered(shared: Any) -> None:
     pid = int(owner.split(":")[1])
     os.kill(pid, signal.SIGKILL)
     final = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
-    assert final["state"] == "succeeded" and final["attempts"] == 2
+    assert final["state"] == "succeeded" and final["attempts"] == 2 and final["runs"] == 1
     run_json = client.get(f"/v1/jobs/{job['id']}/artifacts/run.json").json()
     assert run_json["pid"] != pid
 
