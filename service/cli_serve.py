@@ -13,6 +13,8 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 
 def _settings(args: argparse.Namespace) -> Any:
+    from pydantic import ValidationError
+
     from workers.settings import Settings
 
     overrides: dict[str, Any] = {}
@@ -20,7 +22,16 @@ def _settings(args: argparse.Namespace) -> Any:
         value = getattr(args, key, None)
         if value is not None:
             overrides[key] = value
-    return Settings(**overrides)
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        # one line naming the environment variable, not pydantic's multi-line report
+        first = exc.errors()[0]
+        field = str(first["loc"][0]) if first.get("loc") else "settings"
+        raise ValueError(
+            f"bad setting TOMOSEG_{field.upper()}: {first.get('msg')}"
+            + (f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else "")
+        ) from None
 
 
 def cmd_serve(args: argparse.Namespace) -> int:

@@ -136,6 +136,16 @@ def submit_job(
             raise Problem(
                 422, str(exc), errors=[{"field": "geometry", "message": str(exc)}]
             ) from exc
+    if body.webhook_url is not None:
+        from workers.webhooks import forbidden_target
+
+        refused = forbidden_target(str(body.webhook_url))
+        if refused:
+            raise Problem(
+                422,
+                f"webhook_url: {refused}",
+                errors=[{"field": "webhook_url", "message": refused}],
+            )
     if body.webhook_url is not None and not settings.webhook_secret:
         raise Problem(
             422,

@@ -5,11 +5,14 @@ from __future__ import annotations
 import base64
 import hashlib
 import hmac
+import ipaddress
 import json
 import logging
+import socket
 import threading
 import time
 from typing import Any
+from urllib.parse import urlsplit
 
 from workers.settings import Settings
 from workers.store import JobRow, Store, as_utc
@@ -67,9 +70,35 @@ def payload(row: JobRow) -> dict[str, Any]:
 CLAIM_S = 15.0  # one attempt's hold on a delivery: the 10 s request timeout plus a margin
 
 
+def forbidden_target(url: str) -> str | None:
+    """Why ``url`` must not receive webhooks, or None.
+
+    Link-local (169.254.0.0/16 with the cloud metadata services, fe80::/10), multicast and
+    unspecified addresses are never a receiver: refusing them keeps a job's webhook from probing
+    the server's own infrastructure. Loopback and private networks stay allowed (a dashboard on
+    the beamline network, a receiver beside the server). Checked at submission and again before
+    every delivery, on every address the host name resolves to.
+    """
+    host = urlsplit(url).hostname or ""
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except OSError:
+        return None  # unresolvable now: the delivery fails and is retried like any other error
+    for info in infos:
+        address = ipaddress.ip_address(str(info[4][0]).split("%")[0])
+        if address.is_link_local or address.is_multicast or address.is_unspecified:
+            return f"{host} resolves to {address}, a link-local, multicast or unspecified address"
+    return None
+
+
 def send_once(url: str, msg_id: str, raw: bytes, settings: Settings) -> str | None:
     """One signed POST; None once a 2xx came back, else what went wrong."""
     import httpx
+
+    refused = forbidden_target(url)
+    if refused:
+        log.warning("webhook %s refused: %s", url, refused)
+        return f"refused: {refused}"
 
     ts = int(time.time())
     headers = {

@@ -446,3 +446,21 @@ def test_stored_name_follows_the_content(client: TestClient, tmp_path: Path) -> 
     response = upload(client, hdf5_as_npy)
     assert response.status_code == 201, response.text
     assert response.json()["filename"] == "scan.h5"
+
+
+@pytest.mark.parametrize(
+    "url", ["http://169.254.169.254/latest/meta-data", "http://[fe80::1]/hook", "http://0.0.0.0/x"]
+)
+def test_webhook_to_link_local_or_unspecified_addresses_is_422(
+    client: TestClient, dataset: dict[str, Any], url: str
+) -> None:
+    body = {"dataset_id": dataset["id"], "algorithm": "sleep", "params": {}, "webhook_url": url}
+    problem = assert_problem(client.post("/v1/jobs", json=body), 422, "link-local")
+    assert problem["errors"][0]["field"] == "webhook_url"
+
+
+def test_webhook_targets_on_loopback_and_private_networks_stay_allowed() -> None:
+    from workers.webhooks import forbidden_target
+
+    for url in ("http://127.0.0.1:9000/hook", "http://10.1.2.3/hook", "https://[::1]/hook"):
+        assert forbidden_target(url) is None, url

@@ -29,6 +29,17 @@ def test_serve_refuses_public_bind_without_keys(monkeypatch: pytest.MonkeyPatch,
     assert args.func(args) == 2
 
 
+def test_a_bad_setting_is_one_line_naming_its_variable(
+    monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("TOMOSEG_API_KEYS", '[{"name": "x"}]')  # no sha256, no scopes
+    args = build_parser().parse_args(["serve", "--data-dir", str(tmp_path)])
+    assert args.func(args) == 2
+    err = capsys.readouterr().err
+    assert "TOMOSEG_API_KEYS" in err and len(err.strip().splitlines()) == 1
+
+
 def test_param_values_parse_as_json_else_string() -> None:
     assert _parse_param("iterations=20") == ("iterations", 20)
     assert _parse_param("filter=shepp-logan") == ("filter", "shepp-logan")
