@@ -278,6 +278,7 @@ def calibrate(
         "classification_rms_relative": misfit,
         "rho_e_mean_abs_relative": float(np.mean(np.abs(rho_est - rho) / rho)),
         "z_eff_mean_abs_relative": float(np.mean(np.abs(z_est - z) / z)),
+        "warnings": _calibration_warnings(n_fit, n is None, z),
     }
     return Calibration(
         p=p,
@@ -292,6 +293,24 @@ def calibrate(
         references=materials,
         residuals=residuals,
     )
+
+
+def _calibration_warnings(n_fit: float, fitted: bool, z_refs: np.ndarray) -> list[str]:
+    """What a screening operator should know before trusting this calibration."""
+    warnings = []
+    lo, hi = N_BOUNDS
+    if fitted and min(n_fit - lo, hi - n_fit) < 0.05 * (hi - lo):
+        # the bounded search stopped at its edge: the references do not pin n down (too few
+        # views or too much noise), and Zeff away from the references' range will be biased
+        warnings.append(
+            f"n = {n_fit:.2f} lies at the edge of its search range [{lo}, {hi}] (typical 4-4.7): "
+            "the reference scan does not constrain it; recalibrate with more views or less noise"
+        )
+    warnings.append(
+        f"calibrated on Zeff {float(np.min(z_refs)):.2f}-{float(np.max(z_refs)):.2f}: "
+        "estimates outside this range are extrapolated"
+    )
+    return warnings
 
 
 @dataclass(frozen=True)

@@ -200,3 +200,17 @@ def test_region_refit_recovers_lacs_a_biased_reconstruction_lost():
         got = lac[int(labels[int(rod.center[0]), int(rod.center[1])]) - 1]
         np.testing.assert_allclose(got, want, rtol=0.03)
     assert np.all(sem >= 0)
+
+
+def test_calibration_warns_when_n_sits_at_its_search_bound() -> None:
+    import numpy as np
+
+    from algorithms.spectral.simcad import _calibration_warnings
+
+    z = np.array([6.0, 7.4, 8.3])
+    at_edge = _calibration_warnings(2.52, True, z)
+    assert any("edge of its search range" in w for w in at_edge)
+    typical = _calibration_warnings(4.2, True, z)
+    assert not any("edge" in w for w in typical)
+    assert any("Zeff 6.00-8.30" in w for w in typical)
+    assert not any("edge" in w for w in _calibration_warnings(2.5, False, z))  # n given, not fitted

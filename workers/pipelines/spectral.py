@@ -196,6 +196,7 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
         "materials": len(measured),
         "rho_e_mean_abs_relative": calibration.residuals["rho_e_mean_abs_relative"],
         "z_eff_mean_abs_relative": calibration.residuals["z_eff_mean_abs_relative"],
+        "warnings": calibration.residuals.get("warnings", []),
         "seconds": time.perf_counter() - start,
     }
 
