@@ -50,6 +50,21 @@ class ALM:
             self.fixed.copy(),
         )
 
+    def ordered_by_attenuation(self) -> ALM:
+        """A copy whose labels 1..M-1 run from the least to the most attenuating material (the
+        background stays 0), so label numbers mean the same from one result to the next."""
+        order = np.concatenate([[0], 1 + np.argsort(self.attenuations[1:], kind="stable")])
+        new_label = np.empty_like(order)
+        new_label[order] = np.arange(len(order))
+        return ALM(
+            self.vertices.copy(),
+            self.triangles.copy(),
+            new_label[self.labels],
+            self.attenuations[order],
+            self.half_extent,
+            self.fixed[order],
+        )
+
     def areas(self) -> np.ndarray:
         """Signed triangle areas (positive when counter-clockwise)."""
         return triangle_areas(self.vertices, self.triangles)

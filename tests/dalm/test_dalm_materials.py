@@ -215,3 +215,15 @@ def test_multi_start_keeps_the_start_of_lowest_energy():
     assert [s["tv_weight"] for s in circle.starts] == [None]
     with pytest.raises(ValueError, match="tv_weights"):
         dalm(sim.data, geometry, DALMParams(materials=3, tv_weights=()))
+
+
+def test_outputs_number_the_materials_by_attenuation():
+    from algorithms.dalm.alm import ALM
+
+    vertices = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]])
+    triangles = np.array([[0, 1, 2], [1, 3, 2]])
+    alm = ALM(vertices, triangles, np.array([1, 2]), np.array([0.0, 0.9, 0.2]), (1.0, 1.0))
+    ordered = alm.ordered_by_attenuation()
+    np.testing.assert_allclose(ordered.attenuations, [0.0, 0.2, 0.9])
+    assert ordered.labels.tolist() == [2, 1]  # each triangle keeps its material
+    np.testing.assert_allclose(ordered.attenuations[ordered.labels], alm.attenuations[alm.labels])

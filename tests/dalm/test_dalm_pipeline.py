@@ -97,6 +97,7 @@ def test_pipeline_and_cli_write_the_same_outputs(dataset, tmp_path):
     )
     summary = run(ctx, DALMParams(init="circle", iterations=120))
     json.dumps(summary)
+    assert summary["labels_present"] == [0, 1]
     assert summary["iterations"] >= 1 and events[-1]["fraction"] == 1.0
     labels_job = _check_outputs(tmp_path / "job", sim)
 

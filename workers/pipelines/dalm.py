@@ -59,7 +59,7 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         solver_params(params),
         callback=ctx.callback("deform", _LOAD, _WRITE),
     )
-    alm = result.alm
+    alm = result.alm.ordered_by_attenuation()
     pixel = float(ds.geometry.volume.voxel_size[0])
     units = ds.geometry.units
     shape = (int(ds.geometry.volume.shape[0]), int(ds.geometry.volume.shape[1]))
@@ -107,6 +107,8 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
     return {
         "iterations": len(result.convergence),
         "attenuations": [float(m) for m in mu_world],
+        # a label no triangle holds any more was merged away: its attenuation is not a result
+        "labels_present": [int(k) for k in np.unique(alm.labels)],
         "residual": float(final.get("residual", 0.0)),
         "triangles": int(len(alm.triangles)),
         "vertices": int(len(alm.vertices)),
