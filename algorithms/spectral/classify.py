@@ -151,6 +151,8 @@ def classify_regions(
     regions: list[dict[str, Any]] = []
     alarms: list[str] = []
     aborts: list[str] = []
+    z_refs = [float(r["z_eff"]) for r in calibration.references if "z_eff" in r]
+    z_span = (min(z_refs), max(z_refs)) if z_refs else (-np.inf, np.inf)
     for label in range(1, int(labels.max()) + 1):
         mask = labels == label
         if not mask.any():
@@ -171,6 +173,8 @@ def classify_regions(
             "rho_e": {"value": _finite(est.rho_e), "uncertainty": _finite(est.rho_e_std)},
             "z_eff": {"value": _finite(est.z_eff), "uncertainty": _finite(est.z_eff_std)},
             "fit_residual": _finite(est.residual),
+            # outside the references' Zeff the calibration's power law is extrapolated
+            "extrapolated": bool(not z_span[0] <= est.z_eff <= z_span[1]),
             "match": {
                 "material": None if match.material is None else match.material.name,
                 "category": None if match.material is None else match.material.category,

@@ -83,6 +83,8 @@ def test_spectral_job_classifies_and_alarms_on_peroxide(calibration_file, tmp_pa
     assert doc["decision"] == "alarm" and result["alarms"] == 1
     for key in ("region", "pixels", "centroid", "lac", "rho_e", "z_eff", "match", "alarm"):
         assert key in doc["regions"][0]
+    # water and peroxide lie inside the Zeff range of the references (graphite to aluminium)
+    assert [r["extrapolated"] for r in doc["regions"]] == [False, False]
     for name in ("segmentation.h5", "volume.h5", "material_maps.h5", "convergence.json"):
         assert (out / name).exists()
     # same input, same output (timings aside)
