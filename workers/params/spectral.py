@@ -9,7 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from workers.params.base import AlgorithmEntry, AlgorithmParams
 
 PIPELINE = "workers.pipelines.spectral:run"
-VERSION = "1.0.0"
+VERSION = "1.1.0"  # 1.1.0: calibration warnings, regions flag an extrapolated Zeff
 Regularizer = Literal["linf_vtv", "tnv", "tv", "sirt"]
 LacEstimator = Literal["refit", "mean"]
 Engine = Literal["auto", "fused", "generic"]
