@@ -191,6 +191,14 @@ def _wait_with_bar(client: Any, job_id: str) -> dict[str, Any]:
         return client.wait(job_id, on_progress=update)
 
 
+SUBMIT_EXAMPLES = """examples:
+  tomoseg submit demo.h5 --algorithm fbp --wait -o results/
+  tomoseg submit scan.h5 --algorithm sirt --param iterations=50 --resumable --wait
+  tomoseg submit --dataset ds_0123 --algorithm tv --param lambda=0.05 --server http://host:8000
+prints one JSON line on stdout (job, dataset, state, artifacts); exit 0 done, 2 bad input, 1 failure
+"""
+
+
 def register(subparsers: Any) -> None:
     serve = subparsers.add_parser(
         "serve", help="run the API with the embedded executor (or --broker for Celery)"
@@ -236,14 +244,26 @@ def register(subparsers: Any) -> None:
     worker.set_defaults(func=cmd_worker)
 
     submit = subparsers.add_parser(
-        "submit", help="upload FILE, run an algorithm on the service, fetch the results"
+        "submit",
+        help="upload FILE, run an algorithm on the service, fetch the results",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=SUBMIT_EXAMPLES,
     )
     submit.add_argument("file", nargs="?", help="dataset file (.h5 / .npy)")
-    submit.add_argument("--algorithm", required=True)
     submit.add_argument(
-        "--server", default=os.environ.get("TOMOSEG_SERVER", "http://127.0.0.1:8000")
+        "--algorithm", required=True, help="fbp, sirt, ..., dalm, shape3d, siren, spectral"
     )
-    submit.add_argument("--param", action="append", metavar="KEY=VALUE")
+    submit.add_argument(
+        "--server",
+        default=os.environ.get("TOMOSEG_SERVER", "http://127.0.0.1:8000"),
+        help="API base URL (default $TOMOSEG_SERVER or http://127.0.0.1:8000)",
+    )
+    submit.add_argument(
+        "--param",
+        action="append",
+        metavar="KEY=VALUE",
+        help="algorithm parameter, repeatable; VALUE is JSON where it parses, else a string",
+    )
     submit.add_argument("--geometry", help="geometry JSON file")
     submit.add_argument("--dataset", help="use an uploaded dataset id instead of FILE")
     submit.add_argument("--resumable", action="store_true", help="upload with tus (resumable)")

@@ -179,7 +179,7 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
     name = _NAMES[type(params)]
     entry = catalog()[name]
     start = time.perf_counter()
-    ctx.progress(stage="load", fraction=0.0, message=str(ctx.dataset_path))
+    ctx.progress(stage="load", fraction=0.0, message=ctx.dataset_path.name)  # no server paths
     center = ctx.extra.get("center_offset")
     ds: Dataset = load_dataset(
         ctx.dataset_path,

@@ -67,7 +67,7 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
     """Load ``ctx.dataset_path`` (``ctx.geometry`` overriding), fit the surfaces, write the
     contract's outputs under ``ctx.outdir``; return a JSON-safe summary."""
     started = time.perf_counter()
-    ctx.progress(stage="load", fraction=0.0, message=str(ctx.dataset_path))
+    ctx.progress(stage="load", fraction=0.0, message=ctx.dataset_path.name)  # no server paths
     ds = load_dataset(ctx.dataset_path, geometry=ctx.geometry)
     if ds.kind != "projections" or not isinstance(ds.geometry, Parallel3D | Cone3D):
         raise ValueError(

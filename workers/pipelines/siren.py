@@ -48,7 +48,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
     ``convergence.json`` under ``ctx.outdir``; return a JSON-safe summary."""
     entry = catalog()["siren"]
     start = time.perf_counter()
-    ctx.progress(stage="load", fraction=0.0, message=str(ctx.dataset_path))
+    ctx.progress(stage="load", fraction=0.0, message=ctx.dataset_path.name)  # no server paths
     center = ctx.extra.get("center_offset")
     ds = load_dataset(
         ctx.dataset_path,
