@@ -210,8 +210,11 @@ def main(args: argparse.Namespace) -> int:
         return _fail("--algorithm NAME is needed (tomoseg reconstruct --list shows them)")
     if args.outdir is None:
         return _fail("-o OUTDIR is needed")
-    if args.outdir.exists() and not args.outdir.is_dir():
-        return _fail(f"-o {args.outdir} exists and is not a folder")
+    blocking = next(
+        (d for d in (args.outdir, *args.outdir.parents) if d.exists() and not d.is_dir()), None
+    )
+    if blocking is not None:
+        return _fail(f"-o {args.outdir}: {blocking} exists and is not a folder")
     try:
         entry = get_entry(args.algorithm)
     except KeyError as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,7 @@ EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 def _settings(args: argparse.Namespace) -> Any:
     from pydantic import ValidationError
+    from pydantic_settings import SettingsError
 
     from workers.settings import Settings
 
@@ -24,6 +26,10 @@ def _settings(args: argparse.Namespace) -> Any:
             overrides[key] = value
     try:
         return Settings(**overrides)
+    except SettingsError as exc:  # an environment value that is not even JSON
+        match = re.search(r'field "(\w+)"', str(exc))
+        name = f"TOMOSEG_{match.group(1).upper()}" if match else "a TOMOSEG_ variable"
+        raise ValueError(f"bad setting {name}: not valid JSON") from None
     except ValidationError as exc:
         # one line naming the environment variable, not pydantic's multi-line report
         first = exc.errors()[0]
@@ -106,8 +112,13 @@ def _submit_input_error(args: argparse.Namespace) -> str | None:
         return "give FILE or --dataset ID"
     if args.file and not Path(args.file).is_file():
         return f"{args.file} does not exist or is not a file"
-    if not str(args.server).startswith(("http://", "https://")):
-        return f"--server {args.server!r} must be an http:// or https:// URL"
+    from urllib.parse import urlsplit
+
+    if (
+        not str(args.server).startswith(("http://", "https://"))
+        or not urlsplit(args.server).hostname
+    ):
+        return f"--server {args.server!r} must be an http:// or https:// URL with a host"
     if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
         return f"-o {args.output} exists and is not a folder"
     return None
@@ -141,7 +152,12 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 dataset = client.upload_resumable(args.file, geometry=geometry)
             else:
                 dataset = client.upload(args.file, geometry=geometry)
-            job = client.submit(dataset["id"], args.algorithm, params)
+            try:
+                job = client.submit(dataset["id"], args.algorithm, params)
+            except ApiError:
+                if not args.dataset:  # refused: do not leave the file just uploaded behind
+                    client.delete_dataset(dataset["id"])
+                raise
             print(f"job {job['id']} {job['state']} (dataset {dataset['id']})", file=sys.stderr)
             summary: dict[str, Any] = {"job": job["id"], "dataset": dataset["id"]}
             if not args.wait:
@@ -251,7 +267,7 @@ def register(subparsers: Any) -> None:
     )
     submit.add_argument("file", nargs="?", help="dataset file (.h5 / .npy)")
     submit.add_argument(
-        "--algorithm", required=True, help="fbp, sirt, ..., dalm, shape3d, siren, spectral"
+        "-a", "--algorithm", required=True, help="fbp, sirt, ..., dalm, shape3d, siren, spectral"
     )
     submit.add_argument(
         "--server",
@@ -259,6 +275,7 @@ def register(subparsers: Any) -> None:
         help="API base URL (default $TOMOSEG_SERVER or http://127.0.0.1:8000)",
     )
     submit.add_argument(
+        "-p",
         "--param",
         action="append",
         metavar="KEY=VALUE",

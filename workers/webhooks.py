@@ -86,6 +86,8 @@ def forbidden_target(url: str) -> str | None:
         return None  # unresolvable now: the delivery fails and is retried like any other error
     for info in infos:
         address = ipaddress.ip_address(str(info[4][0]).split("%")[0])
+        if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+            address = address.ipv4_mapped  # ::ffff:169.254.169.254 reaches the IPv4 host
         if address.is_link_local or address.is_multicast or address.is_unspecified:
             return f"{host} resolves to {address}, a link-local, multicast or unspecified address"
     return None

@@ -197,6 +197,9 @@ def test_outputs_that_cannot_be_written_exit_2_before_any_work(
         ["reconstruct", str(dataset), "--algorithm", "fbp", "-o", str(dataset)], capsys
     )
     assert code == 2 and "is not a folder" in err
+    nested = ["reconstruct", str(dataset), "--algorithm", "fbp", "-o", str(dataset / "x")]
+    code, _, err = _run(nested, capsys)
+    assert code == 2 and "is not a folder" in err
     code, _, err = _run(["simulate", "shepp_logan", "-o", str(tmp_path)], capsys)
     assert code == 2 and "is a directory" in err
     code, _, err = _run(

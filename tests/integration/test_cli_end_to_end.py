@@ -68,10 +68,18 @@ def test_submit_fbp_with_wait_downloads_volume(server: tuple[str, Path]) -> None
         truth = fh["volume"][()]
     assert volume.shape == truth.shape == (32, 32) and np.isfinite(volume).all()
     assert np.corrcoef(volume.ravel(), truth.ravel())[0, 1] > 0.8
+    with Client(base) as client:
+        before = len(client.datasets())
     bad = tomoseg(
         "submit", str(data), "--algorithm", "fbp", "--param", "no_such=1", "--server", base
     )
     assert bad.returncode == 2 and "no_such" in bad.stderr
+    with Client(base) as client:
+        assert len(client.datasets()) == before  # the refused job's upload was removed
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["state"] == "succeeded" and {a["name"] for a in summary["artifacts"]} >= {
+        "volume.h5"
+    }
 
 
 def test_parallel3d_fbp_split_in_slabs_matches_one_piece(server: tuple[str, Path]) -> None:

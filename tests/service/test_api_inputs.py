@@ -449,7 +449,13 @@ def test_stored_name_follows_the_content(client: TestClient, tmp_path: Path) -> 
 
 
 @pytest.mark.parametrize(
-    "url", ["http://169.254.169.254/latest/meta-data", "http://[fe80::1]/hook", "http://0.0.0.0/x"]
+    "url",
+    [
+        "http://169.254.169.254/latest/meta-data",
+        "http://[fe80::1]/hook",
+        "http://0.0.0.0/x",
+        "http://[::ffff:169.254.169.254]/",  # IPv4-mapped IPv6 spelling of the same host
+    ],
 )
 def test_webhook_to_link_local_or_unspecified_addresses_is_422(
     client: TestClient, dataset: dict[str, Any], url: str
@@ -464,3 +470,20 @@ def test_webhook_targets_on_loopback_and_private_networks_stay_allowed() -> None
 
     for url in ("http://127.0.0.1:9000/hook", "http://10.1.2.3/hook", "https://[::1]/hook"):
         assert forbidden_target(url) is None, url
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "params", "field"),
+    [
+        ("dalm", {"tv_weights": [True, 0.1]}, "params.tv_weights"),
+        ("dalm", {"tv_weights": ["0.1"]}, "params.tv_weights"),
+        ("sirt", {"nonneg": "yes"}, "params.nonneg"),
+        ("sirt", {"nonneg": 1}, "params.nonneg"),
+    ],
+)
+def test_list_items_and_booleans_are_not_coerced_either(
+    client: TestClient, dataset: dict[str, Any], algorithm: str, params: dict, field: str
+) -> None:
+    body = {"dataset_id": dataset["id"], "algorithm": algorithm, "params": params}
+    problem = assert_problem(client.post("/v1/jobs", json=body), 422)
+    assert problem["errors"][0]["field"] == field

@@ -33,11 +33,12 @@ def test_a_bad_setting_is_one_line_naming_its_variable(
     monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture
 ) -> None:
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setenv("TOMOSEG_API_KEYS", '[{"name": "x"}]')  # no sha256, no scopes
-    args = build_parser().parse_args(["serve", "--data-dir", str(tmp_path)])
-    assert args.func(args) == 2
-    err = capsys.readouterr().err
-    assert "TOMOSEG_API_KEYS" in err and len(err.strip().splitlines()) == 1
+    for value in ('[{"name": "x"}]', "notjson"):  # no sha256 and scopes; not JSON at all
+        monkeypatch.setenv("TOMOSEG_API_KEYS", value)
+        args = build_parser().parse_args(["serve", "--data-dir", str(tmp_path)])
+        assert args.func(args) == 2
+        err = capsys.readouterr().err
+        assert "TOMOSEG_API_KEYS" in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_param_values_parse_as_json_else_string() -> None:
@@ -74,6 +75,7 @@ def test_submit_bad_input_is_one_line_exit_2(tmp_path, capsys: pytest.CaptureFix
         ([str(tmp_path / "missing.h5")], "does not exist"),
         ([str(existing), "--server", "not-a-url"], "must be an http"),
         ([str(existing), "-o", str(existing)], "is not a folder"),
+        ([str(existing), "--server", "http://"], "with a host"),
     ]
     for argv, needle in cases:
         assert cmd_submit(_submit_args(tmp_path, *argv)) == 2

@@ -23,18 +23,45 @@ class AlgorithmParams(BaseModel):
 
     @field_validator("*", mode="before")
     @classmethod
-    def _no_bools_or_strings_for_numbers(cls, value: Any, info: ValidationInfo) -> Any:
-        """pydantic's lax mode reads ``true`` as 1 and ``"5"`` as 5; a client meant neither."""
+    def _no_coercion_between_kinds(cls, value: Any, info: ValidationInfo) -> Any:
+        """pydantic's lax mode reads ``true`` as 1, ``"5"`` as 5 and ``"yes"`` as true; a client
+        meant none of them (list items included)."""
         if value is None or info.field_name is None:
             return value
-        allowed = _leaf_types(cls.model_fields[info.field_name].annotation)
-        if object in allowed:
-            return value
-        if isinstance(value, bool) and bool not in allowed:
-            raise ValueError(f"a number is expected, not {str(value).lower()}")
-        if isinstance(value, str) and allowed - {type(None)} <= {int, float}:
-            raise ValueError(f"a number is expected, not the string {value!r}")
+        annotation = cls.model_fields[info.field_name].annotation
+        items = _list_item_annotation(annotation)
+        if isinstance(value, list) and items is not None:
+            for item in value:
+                _check_kind(item, _leaf_types(items))
+        else:
+            _check_kind(value, _leaf_types(annotation))
         return value
+
+
+def _check_kind(value: Any, allowed: set[Any]) -> None:
+    """Refuse a value of another JSON kind than the annotation's (bool, number, string)."""
+    if value is None or object in allowed:
+        return
+    kinds = allowed - {type(None)}
+    if isinstance(value, bool) and bool not in kinds:
+        raise ValueError(f"a number is expected, not {str(value).lower()}")
+    if isinstance(value, str) and kinds <= {int, float}:
+        raise ValueError(f"a number is expected, not the string {value!r}")
+    if kinds == {bool} and not isinstance(value, bool):
+        raise ValueError(f"true or false is expected, not {value!r}")
+
+
+def _list_item_annotation(annotation: Any) -> Any | None:
+    """The item type of a ``list[...]`` annotation (through Optional and Annotated), or None."""
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        found = [_list_item_annotation(a) for a in typing.get_args(annotation)]
+        return next((f for f in found if f is not None), None)
+    if origin is typing.Annotated:
+        return _list_item_annotation(typing.get_args(annotation)[0])
+    if origin in (list, tuple) and typing.get_args(annotation):
+        return typing.get_args(annotation)[0]
+    return None
 
 
 def _leaf_types(annotation: Any) -> set[Any]:
