@@ -139,14 +139,18 @@ def test_image_tv_init_labels_the_mesh():
     assert dice(labels, sim.labels, 1) > 0.9
 
 
-def test_limited_angle_rule_scales_the_budget_with_the_missing_wedge():
-    """gap g over 30 deg: lambda * (g/30)^2, tol / (g/30)^2 and iterations * g/30 (here 93 deg)."""
-    n = 48
-    geometry = Parallel2D(
-        angles=tuple(np.deg2rad(np.linspace(-45, 45, 30, endpoint=False))),
+def _limited_angle(n: int, half_deg: float) -> Parallel2D:
+    """30 parallel views over [-half_deg, half_deg) onto an n x n unit-pixel grid."""
+    return Parallel2D(
+        angles=tuple(np.deg2rad(np.linspace(-half_deg, half_deg, 30, endpoint=False))),
         det_count=n,
         volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
     )
+
+
+def test_limited_angle_rule_scales_the_budget_with_the_missing_wedge():
+    """gap g over 30 deg: lambda * (g/30)^2, tol / (g/30)^2 and iterations * g/30 (here 93 deg)."""
+    geometry = _limited_angle(48, 45.0)
     sim = simulate_dataset(_disks(2), geometry, noise=0.0, seed=0)
     assert sim.data is not None
     kw = {"materials": 2, "init": "circle", "max_iterations": 4, "tol": 0.0}
@@ -171,11 +175,7 @@ def test_limited_angle_on_a_coarse_grid_keeps_every_material():
     from algorithms.phantoms.materials import material_phantoms
 
     n = 64
-    geometry = Parallel2D(
-        angles=tuple(np.deg2rad(np.linspace(-60, 60, 30, endpoint=False))),
-        det_count=n,
-        volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
-    )
+    geometry = _limited_angle(n, 60.0)
     sim = simulate_dataset(material_phantoms()["three_materials"], geometry, noise=0.01, seed=3)
     assert sim.data is not None and sim.labels is not None
     result = dalm(sim.data, geometry, DALMParams(materials=4, tv_weights=(0.003,)))
