@@ -97,6 +97,13 @@ def inspect_file(
     is neither HDF5 nor .npy).
     """
     fmt = sniff_format(path)
+    sides = (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json"))
+    if fmt == "npy" and geometry is None and not any(side.exists() for side in sides):
+        # an upload has no side file (a registered file may): the geometry comes with the request
+        raise InvalidDataset(
+            "a .npy upload needs its geometry: the multipart field 'geometry', the X-Geometry "
+            "header, tus metadata 'geometry' or the registration's 'geometry'"
+        )
     _precheck(path, fmt, max_elements, max_dimension)
     from algorithms.io.datasets import DatasetError, inspect_dataset
 

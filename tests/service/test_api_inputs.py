@@ -487,3 +487,12 @@ def test_list_items_and_booleans_are_not_coerced_either(
     body = {"dataset_id": dataset["id"], "algorithm": algorithm, "params": params}
     problem = assert_problem(client.post("/v1/jobs", json=body), 422)
     assert problem["errors"][0]["field"] == field
+
+
+def test_npy_upload_without_geometry_says_where_the_geometry_goes(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    npy = tmp_path / "sino.npy"
+    np.save(npy, np.zeros((8, 16), dtype=np.float32))
+    assert_problem(upload(client, npy), 422, "the multipart field 'geometry'")
+    assert_nothing_stored(client, settings)
