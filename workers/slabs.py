@@ -74,4 +74,39 @@ def assemble(storage: Storage, parent_id: str, children: list[JobRow]) -> dict[s
     import shutil
 
     shutil.rmtree(slab_root, ignore_errors=True)
-    return {"slabs": len(ordered), "shape": list(pieces and volume.shape or [])}
+    return {
+        **_merged_summaries([c.summary or {} for c in ordered]),
+        "slabs": len(ordered),
+        "shape": list(pieces and volume.shape or []),
+    }
+
+
+def _merged_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    """The whole job's summary from its slabs': what they share, summed time, the worst residual."""
+    if not summaries:
+        return {}
+    first = summaries[0]
+    merged: dict[str, Any] = {
+        key: first[key]
+        for key in (
+            "algorithm",
+            "algorithm_version",
+            "center_offset_used",
+            "center_offset_estimated",
+        )
+        if key in first
+    }
+    seconds = [float(s["seconds"]) for s in summaries if isinstance(s.get("seconds"), int | float)]
+    if seconds:
+        merged["seconds"] = round(sum(seconds), 3)  # compute time over all workers
+    residuals = [
+        float(s["final_relative_residual"])
+        for s in summaries
+        if isinstance(s.get("final_relative_residual"), int | float)
+    ]
+    if residuals:
+        merged["final_relative_residual"] = max(residuals)
+    iterations = [int(s["iterations"]) for s in summaries if isinstance(s.get("iterations"), int)]
+    if iterations:
+        merged["iterations"] = max(iterations)
+    return merged

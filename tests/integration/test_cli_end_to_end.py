@@ -93,6 +93,8 @@ def test_parallel3d_fbp_split_in_slabs_matches_one_piece(server: tuple[str, Path
         assert job["slabs"] == 2
         done = client.wait(job["id"], timeout=120, poll=0.2)
         assert done["state"] == "succeeded", done
+        assert done["summary"]["algorithm"] == "fbp" and done["summary"]["slabs"] == 2
+        assert done["summary"]["shape"] == [16, 16, 16] and "center_offset_used" in done["summary"]
         client.download(job["id"], "volume.h5", root / "slabbed.h5")
     from workers.params.classic import ENTRIES
     from workers.pipelines.context import JobContext
