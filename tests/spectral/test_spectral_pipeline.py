@@ -171,3 +171,17 @@ def test_segmentation_keeps_light_objects_beside_metal():
     assert labels.max() == 2 and labels[10, 10] != labels[28, 28] and labels[2, 35] == 0
     with pytest.raises(ValueError, match="threshold"):
         segment_regions(np.stack([mean]), threshold=0.0)
+
+
+def test_a_calibration_edited_after_it_was_made_is_refused(calibration_file, tmp_path):
+    path, _ = calibration_file
+    doc = json.loads(path.read_text())
+    doc["p"][0] *= 1.01
+    edited = tmp_path / "edited.json"
+    edited.write_text(json.dumps(doc))
+    data = _write(tmp_path / "bag.h5", _phantom(BAG))
+    with pytest.raises(DatasetError, match="changed after it was made"):
+        run(
+            JobContext(dataset_path=data, outdir=tmp_path / "o"),
+            SpectralParams(calibration=str(edited)),
+        )

@@ -220,6 +220,13 @@ def load_calibration(ctx: JobContext, reference: str) -> tuple[Calibration, str]
         calibration = Calibration.from_json(doc)
     except (ValueError, KeyError, TypeError) as exc:
         raise DatasetError(f"calibration {reference!r}: {exc}") from None
+    # The id is a hash of the content: a calibration edited after it was made is refused, so a
+    # screening decision always names the calibration it really used.
+    if doc.get("id") is not None and doc["id"] != calibration.id:
+        raise DatasetError(
+            f"calibration {reference!r} was changed after it was made: its id {doc['id']!r} "
+            f"does not match its content ({calibration.id!r}); run spectral-calibrate again"
+        )
     return calibration, str(doc.get("id") or calibration.id)
 
 
