@@ -131,3 +131,17 @@ def test_pipeline_default_init(dataset, tmp_path):
     assert summary["iterations"] >= 1
     labels = _check_outputs(tmp_path / "auto", sim)
     assert dice(labels, sim.labels, 1) > 0.9
+
+
+def test_anisotropic_pixels_are_bad_input_before_any_work(dataset, tmp_path):
+    from algorithms.io.datasets import DatasetError
+
+    path, _ = dataset
+    with h5py.File(path) as f:
+        geometry = json.loads(f["tomoseg/geometry"][()])
+    geometry["volume"]["voxel_size"] = [0.5, 1.0]
+    geometry["volume"]["shape"] = [48, 24]
+    ctx = JobContext(dataset_path=path, outdir=tmp_path / "o", geometry=geometry)
+    with pytest.raises(DatasetError, match="square pixels"):
+        run(ctx, DALMParams(init="circle", iterations=5))
+    assert not (tmp_path / "o" / "segmentation.h5").exists()

@@ -10,7 +10,7 @@ import numpy as np
 from algorithms.dalm import alm_to_json, dalm
 from algorithms.dalm.solver import DALMParams as SolverParams
 from algorithms.geometry import Fan2D, Parallel2D
-from algorithms.io.datasets import load_dataset
+from algorithms.io.datasets import DatasetError, load_dataset
 from algorithms.io.gltf import MeshPart, write_mesh_glb
 from algorithms.io.outputs import write_convergence, write_json, write_segmentation
 from workers.params.dalm import DALMParams
@@ -52,6 +52,10 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
             f"dalm segments 2D single-channel sinograms (parallel2d or fan2d), got "
             f"{ds.kind} data in a {ds.geometry.type} geometry"
         )
+    voxel = ds.geometry.volume.voxel_size
+    if abs(voxel[0] - voxel[1]) > 1e-9 * max(voxel):
+        # the mesh lives in pixel units: bad input for this algorithm, found before any work
+        raise DatasetError(f"dalm needs square pixels, got volume voxel_size {list(voxel)}")
     ctx.progress(stage="load", fraction=_LOAD, message=f"data {list(ds.data.shape)}")
     result = dalm(
         np.asarray(ds.data),
