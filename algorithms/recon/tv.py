@@ -76,6 +76,7 @@ def tv(
     x0: torch.Tensor | None = None,
     tol: float = 1e-5,
     step_ratio: float | None = None,
+    length_scale: float = 1.0,
     adaptive: bool = False,
     callback: Callback | None = None,
 ) -> ReconResult:
@@ -86,8 +87,12 @@ def tv(
     magnitude times the number of rays per pixel; see docs/algorithms.md for tuned values).
     Step sizes: tau = 1 / (||K|| rho), sigma = rho / ||K|| with ||K|| <= sqrt(2) ||A|| (power
     method) and rho = ``step_ratio`` (default: STEP_RATIO_GAIN times a unit-free estimate of the
-    dual/primal size ratio); ``adaptive`` rebalances rho from the residuals instead. Stops on the
-    relative PDHG residuals (``tol``) or after ``iterations``.
+    dual/primal size ratio, times ``length_scale``); ``adaptive`` rebalances rho from the
+    residuals instead. Stops on the relative PDHG residuals (``tol``) or after ``iterations``.
+
+    ``length_scale``: the voxel size in the geometry's length unit. A scales with it while D
+    (per pixel) does not; multiplying rho by it makes the iterates of the same physical problem
+    written in mm or in cm identical (A -> vA, x -> x/v: tau -> tau/v^2, sigma unchanged).
     """
     if lam < 0:
         raise ValueError(f"lam must be >= 0, got {lam}")
@@ -103,7 +108,7 @@ def tv(
     # ||K||^2 <= ||A||^2 + ||c D||^2 = 2 ||A||^2: a safe bound that spares a power method on K
     k_norm = math.sqrt(2.0) * a_norm
     if step_ratio is None:
-        step_ratio = STEP_RATIO_GAIN * _scale_ratio(op, data, k_norm)
+        step_ratio = STEP_RATIO_GAIN * _scale_ratio(op, data, k_norm) * float(length_scale)
     tau = 1.0 / (k_norm * step_ratio)
     sigma = step_ratio / k_norm
     return pdhg(

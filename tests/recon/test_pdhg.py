@@ -170,3 +170,32 @@ def test_pdhg_adaptive_and_per_block_steps_reach_the_same_minimiser(dense_operat
         iterations=3000,
     )
     assert float(np.abs(res.image.numpy() - x_ref).max()) < 1e-2
+
+
+def test_tv_converges_the_same_in_any_length_unit() -> None:
+    """The same scan written with 0.1 or 20 units per voxel: identical physical iterates when
+    length_scale is the voxel size (it was 7 dB worse after 100 iterations at 0.1 without)."""
+    from dataclasses import replace
+
+    from algorithms.geometry import VolumeGrid
+    from algorithms.operators.projector import make_projector
+    from algorithms.recon.tv import tv
+    from algorithms.simulate import SimulationRequest, default_geometry, simulate
+
+    geo = default_geometry("parallel2d", size=32, angles=24)
+    sim = simulate("two_materials", SimulationRequest(geometry=geo, noise=0.01, seed=1))
+    y = torch.as_tensor(sim.data, dtype=torch.float32)
+    images = []
+    for v in (1.0, 0.1, 20.0):
+        scaled = replace(
+            geo,
+            det_spacing=geo.det_spacing * v,
+            volume=VolumeGrid(shape=(32, 32), voxel_size=(v, v)),
+        )
+        op = make_projector(scaled)
+        lam = 0.05 * v  # the same physical weight: lam scales with A (the auto rule does this)
+        result = tv(op, y, lam, iterations=60, tol=0.0, length_scale=v)
+        images.append(result.image.numpy() * v)  # attenuation per pixel
+    scale = float(np.abs(images[0]).max())
+    for other in images[1:]:
+        np.testing.assert_allclose(other, images[0], atol=2e-3 * scale)

@@ -47,8 +47,19 @@ def auto_tv_lambda(op: Any, y: torch.Tensor, relative: float) -> float:
     return float(relative * back.abs().mean())
 
 
+def _voxel_scale(geometry: Geometry) -> float:
+    """The geometric-mean voxel size, the length scale TV's step sizes need (recon/tv.py)."""
+    sizes = [float(v) for v in geometry.volume.voxel_size]
+    return float(math.prod(sizes) ** (1.0 / len(sizes)))
+
+
 def _iterative(
-    name: str, params: ClassicParams, op: Any, y: torch.Tensor, callback: Callback
+    name: str,
+    params: ClassicParams,
+    op: Any,
+    y: torch.Tensor,
+    callback: Callback,
+    length_scale: float = 1.0,
 ) -> tuple[ReconResult, dict[str, Any]]:
     """Run one iterative algorithm on one operator; returns the result and the settings used."""
     from algorithms.recon.cgls import cgls
@@ -92,6 +103,7 @@ def _iterative(
             iterations=params.iterations,
             nonneg=params.nonneg,
             tol=params.tol,
+            length_scale=length_scale,
             callback=callback,
         )
         return res, {"lambda_used": lam}
@@ -146,7 +158,12 @@ def reconstruct(
             hi = _LOAD + (_WRITE - _LOAD) * (r + 1) / rows
             y = torch.as_tensor(np.ascontiguousarray(data[:, r, :]), device=op.device)
             res, extra = _iterative(
-                name, params, op, y, callback_for(f"{name} slice {r + 1}/{rows}", lo, hi)
+                name,
+                params,
+                op,
+                y,
+                callback_for(f"{name} slice {r + 1}/{rows}", lo, hi),
+                _voxel_scale(slice_geo),
             )
             slices.append(res.image)
             records.append(res.convergence)
@@ -157,7 +174,9 @@ def reconstruct(
         return torch.stack(slices), _combine_records(records), summary
     op = make_projector(geometry, device=device)
     y = torch.as_tensor(np.ascontiguousarray(data), device=op.device)
-    res, extra = _iterative(name, params, op, y, callback_for(name, _LOAD, _WRITE))
+    res, extra = _iterative(
+        name, params, op, y, callback_for(name, _LOAD, _WRITE), _voxel_scale(geometry)
+    )
     return res.image, res.convergence, extra
 
 
