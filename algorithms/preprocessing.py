@@ -205,7 +205,8 @@ def estimate_center_offset(
     Fan beam (``fan2d``; ``cone3d`` through its central detector row): conjugate rays. Every ray
     of a full-turn scan is measured twice, from two source positions; at the right offset the
     sinogram interpolated at each ray's conjugate (view, column) matches the ray's own value, so
-    the mean squared mismatch is minimised. Needs angles over (nearly) a full turn.
+    the mean squared mismatch is minimised. A full turn uses every ray; a short scan (at least a
+    half turn, e.g. 180 degrees plus the fan angle) the rays whose conjugate lies inside the arc.
 
     The metric is scanned in half-pixel steps over ``[-search_range, search_range]`` (default a
     quarter of the detector) and refined by golden-section search. ``sinogram`` holds line
@@ -245,11 +246,14 @@ def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
     sorted_sino = sino[order]
     span = sorted_angles[-1] - sorted_angles[0]
     step = float(np.median(np.diff(sorted_angles))) if len(angles) > 1 else 0.0
-    if len(angles) < 16 or span + 1.5 * step < 2 * np.pi - 1e-6:
-        raise ValueError("fan-beam centre estimation needs at least 16 angles over a full turn")
-    # periodic in the view angle: append the first view one turn later
-    ext_angles = np.append(sorted_angles, sorted_angles[0] + 2 * np.pi)
-    ext_sino = np.vstack([sorted_sino, sorted_sino[:1]])
+    if len(angles) < 16 or span + step < np.pi:
+        raise ValueError("fan-beam centre estimation needs at least 16 angles over a half turn")
+    if span + 1.5 * step >= 2 * np.pi - 1e-6:
+        # a full turn is periodic in the view angle: append the first view one turn later
+        ext_angles = np.append(sorted_angles, sorted_angles[0] + 2 * np.pi)
+        ext_sino = np.vstack([sorted_sino, sorted_sino[:1]])
+    else:  # a short scan: only rays whose conjugate view lies inside the arc take part
+        ext_angles, ext_sino = sorted_angles, sorted_sino
     n_det = fan.det_count
     scale = float(np.abs(sino).mean()) or 1.0
 
@@ -267,7 +271,7 @@ def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
         col = u / g.det_spacing + (n_det - 1) / 2.0
         rel = np.mod(beta - sorted_angles[0], 2 * np.pi) + sorted_angles[0]
         view = np.interp(rel, ext_angles, np.arange(len(ext_angles)))
-        ok = (col >= 0) & (col <= n_det - 1)
+        ok = (col >= 0) & (col <= n_det - 1) & (rel <= ext_angles[-1])
         v0 = np.clip(np.floor(view).astype(np.int64), 0, len(ext_angles) - 2)
         c0 = np.clip(np.floor(col).astype(np.int64), 0, n_det - 2)
         wv, wc = view - v0, col - c0
@@ -277,8 +281,8 @@ def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
             + wv * (1 - wc) * ext_sino[v0 + 1, c0]
             + wv * wc * ext_sino[v0 + 1, c0 + 1]
         )
-        if not np.any(ok):
-            return np.inf
+        if np.count_nonzero(ok) < 0.02 * ok.size:
+            return np.inf  # too few measured conjugate pairs to judge this offset
         return float(np.mean(((sino - conj)[ok] / scale) ** 2))
 
     return metric

@@ -40,13 +40,19 @@ def detector_frames(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
     return ray, e_u
 
 
-def ray_bundle(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
-    """Origins and unit directions of all rays, each of shape (*geometry.data_shape, ndim)."""
+def ray_bundle(
+    geometry: Geometry, subpixel: tuple[float, float] = (0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
+    """Origins and unit directions of all rays, each of shape (*geometry.data_shape, ndim).
+
+    ``subpixel`` = (column, row) offset of every ray from its pixel centre, in pixels (each in
+    (-0.5, 0.5); the row offset only in 3D): the rays of detector supersampling.
+    """
     ray, e_u = detector_frames(geometry)  # (A, 2)
     if isinstance(geometry, Parallel2D | Fan2D):
-        u = geometry.det_centers() - geometry.axis_u()  # (D,)
+        u = geometry.det_centers() + subpixel[0] * geometry.det_spacing - geometry.axis_u()
     else:
-        u = geometry.det_col_centers() - geometry.axis_u()
+        u = geometry.det_col_centers() + subpixel[0] * geometry.det_spacing[1] - geometry.axis_u()
     if isinstance(geometry, Parallel2D):
         origins = u[None, :, None] * e_u[:, None, :]
         directions = np.broadcast_to(ray[:, None, :], origins.shape).copy()
@@ -56,7 +62,7 @@ def ray_bundle(geometry: Geometry) -> tuple[np.ndarray, np.ndarray]:
         det = -geometry.origin_detector * ray[:, None, :] + u[None, :, None] * e_u[:, None, :]
         origins = np.broadcast_to(src[:, None, :], det.shape).copy()
         return origins, _unit(det - origins)
-    v = geometry.det_row_centers()  # (R,)
+    v = geometry.det_row_centers() + subpixel[1] * geometry.det_spacing[0]  # (R,)
     n_a, n_r, n_c = geometry.data_shape
     e_u3 = np.concatenate([e_u, np.zeros((n_a, 1))], axis=-1)  # (A, 3)
     ray3 = np.concatenate([ray, np.zeros((n_a, 1))], axis=-1)

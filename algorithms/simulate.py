@@ -323,8 +323,39 @@ def simulate_labelled_phantom(phantom: Any, request: SimulationRequest) -> Simul
         attenuations=np.asarray(fitted.attenuations, dtype=np.float32),
         materials=tuple(fitted.materials),
         # world length of one normalised phantom unit (the phantom's radius on this grid)
-        meta={"phantom": phantom.name, "phantom_radius": in_plane_radius(grid)},
+        meta={
+            "phantom": phantom.name,
+            "phantom_radius": in_plane_radius(grid),
+            "warnings": outside_grid_warnings(fitted.shapes, grid),
+        },
     )
+
+
+def outside_grid_warnings(shapes: Iterable[Any], grid: VolumeGrid) -> list[str]:
+    """A note per world axis along which the phantom's shapes reach beyond the grid's box.
+
+    The data integrate the whole object (the "long object" of a real scan), but the truth is
+    rasterised on the grid only: a user comparing against it should know (e.g. a 3D phantom in
+    a volume of a few slices).
+    """
+    from algorithms.phantoms.analytic import _bounding_box
+
+    shape_list = list(shapes)
+    if not shape_list:
+        return []
+    boxes = [_bounding_box(s) for s in shape_list]
+    low = np.min([b[0] for b in boxes], axis=0)
+    high = np.max([b[1] for b in boxes], axis=0)
+    half = 0.5 * np.asarray(grid.shape[::-1], float) * np.asarray(grid.voxel_size[::-1], float)
+    notes = []
+    for axis, name in enumerate("xyz"[: len(low)]):
+        reach = max(-low[axis], high[axis])
+        if reach > half[axis] * (1 + 1e-6):
+            notes.append(
+                f"the phantom reaches {name} = ±{reach:.4g} beyond the volume's ±{half[axis]:.4g}: "
+                "its parts outside the grid are in the data but not in the truth"
+            )
+    return notes
 
 
 def available_phantoms(

@@ -208,6 +208,9 @@ def main(args: argparse.Namespace) -> int:
         "noise": args.noise,
         "photons": args.photons,
         "seed": args.seed,
+        "warnings": list(sim.meta.get("warnings", [])),
     }
+    for note in summary["warnings"]:
+        print(f"tomoseg simulate: warning: {note}", file=sys.stderr)
     print(json.dumps(summary))
     return EXIT_OK

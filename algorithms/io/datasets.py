@@ -547,9 +547,11 @@ def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
 
 
 def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float, str]:
-    """Centre-of-rotation offset (detector pixels) and the method used: Vo's Fourier method
-    (``algorithms.preprocessing``) for parallel beams covering a half turn, otherwise the
-    centre-of-mass sinusoid fit."""
+    """Centre-of-rotation offset (detector pixels) and the method used (``algorithms.
+    preprocessing``): Vo's Fourier method for parallel beams covering a half turn; for fan and
+    cone beams over more than a half turn but less than a full one (short scans), conjugate
+    rays; otherwise the centre-of-mass sinusoid fit (exact for parallel beams over any arc and,
+    measured, for fan beams over a full turn, but 2 px off on a 230-degree fan short scan)."""
     from algorithms.preprocessing import estimate_center_offset
 
     if geometry.type in ("parallel2d", "parallel3d"):
@@ -557,7 +559,19 @@ def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float
             return float(estimate_center_offset(data, geometry)), "vo-fourier"
         except ValueError:
             pass  # e.g. less than a half turn of angles
+    elif not _full_turn(geometry):
+        try:
+            return float(estimate_center_offset(data, geometry)), "fan-conjugate"
+        except ValueError:
+            pass  # less than a half turn: no conjugate rays to compare
     return _com_center_offset(data, geometry), "centre-of-mass"
+
+
+def _full_turn(geometry: Geometry) -> bool:
+    """True when the angles cover 360 degrees (up to one step)."""
+    t = np.sort(np.mod(geometry.angles_array(), 2 * np.pi))
+    gaps = np.diff(np.append(t, t[0] + 2 * np.pi))
+    return bool(gaps.max() <= 1.5 * np.median(gaps))
 
 
 CENTER_PROBE_ROWS = 16

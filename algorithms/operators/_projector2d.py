@@ -11,15 +11,29 @@ import torch
 from algorithms.geometry import Fan2D, Parallel2D
 from algorithms.operators._joseph import joseph_matrix_2d
 from algorithms.operators._sparse import SparseProjector, cached_matrices
+from algorithms.operators._subpixels import column_offsets
 from algorithms.rays import ray_bundle
 
 
 def system_matrix_2d(geometry: Parallel2D | Fan2D) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """(A, A^T) of a 2D geometry, float32 CSR of shape (angles * detector, ny * nx); cached."""
+    """(A, A^T) of a 2D geometry, float32 CSR of shape (angles * detector, ny * nx); cached.
+
+    A detector pixel wider than a voxel (at the rotation axis) is the mean of several Joseph rays
+    across its width (``_subpixels``), so that every voxel is reached.
+    """
 
     def build() -> sp.csr_matrix:
-        origins, directions = ray_bundle(geometry)
-        return joseph_matrix_2d(origins, directions, geometry.volume)
+        offsets = column_offsets(geometry)
+        total: sp.csr_matrix | None = None
+        for offset in offsets:
+            origins, directions = ray_bundle(geometry, subpixel=(offset, 0.0))
+            part = joseph_matrix_2d(origins, directions, geometry.volume)
+            total = part if total is None else total + part
+        assert total is not None
+        if len(offsets) > 1:
+            total = (total * np.float32(1.0 / len(offsets))).astype(np.float32).tocsr()
+            total.sort_indices()
+        return total
 
     return cached_matrices(geometry, build)
 

@@ -9,7 +9,8 @@ geometry is a volume of one slice, so the interpolation is linear and the result
 Each voxel plane is a 2D image, so one batched 2D ``grid_sample`` (planes as the batch axis) does
 all the interpolation of a chunk of angles; along a ray the in-plane sample coordinates are affine
 in the plane position, so the sampling grid costs two multiply-adds per sample. The adjoint is
-``grid_sample``'s input gradient, the exact transpose of the same weights.
+``grid_sample``'s input gradient, the exact transpose of the same weights. A detector pixel
+wider than a voxel is the mean of several rays across it (``_subpixels``), as in the matrices.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import torch.nn.functional as F  # noqa: N812 - the usual alias
 
 from algorithms.geometry import Geometry
 from algorithms.operators._sparse import single_thread_if_small
+from algorithms.operators._subpixels import subpixel_offsets
 from algorithms.operators.base import LinearOperator, resolve_device
 from algorithms.rays import ray_bundle
 
@@ -54,32 +56,50 @@ class RayDrivenProjector(LinearOperator):
         n_r, n_c = (1, self.range_shape[1]) if flat else self.range_shape[1:]
         self._data_shape = (n_a, n_r, n_c)
         planes = max(self._vol_shape[1:])
-        self._work = n_a * n_r * n_c * planes * 4  # bilinear taps per call and batch item
+        self._subpixels = subpixel_offsets(geometry)
+        rays = n_a * n_r * n_c * len(self._subpixels)
+        self._work = rays * planes * 4  # bilinear taps per call and batch item
         self._angles_per_chunk = max(1, _SAMPLES_PER_CHUNK // (n_r * n_c * planes))
-        self._chunks: dict[int, tuple[_RayGroup, ...]] = {}
-        self._cache_chunks = n_a * n_r * n_c * planes <= 4 * _SAMPLES_PER_CHUNK
+        self._chunks: dict[tuple[int, int], tuple[_RayGroup, ...]] = {}
+        self._cache_chunks = rays * planes <= 4 * _SAMPLES_PER_CHUNK
 
-    def _groups(self, start: int) -> tuple[_RayGroup, ...]:
-        cached = self._chunks.get(start)
+    def _chunk_keys(self) -> list[tuple[int, int]]:
+        """(sub-ray, first angle) of every chunk of work."""
+        starts = range(0, self.geometry.num_angles, self._angles_per_chunk)
+        return [(s, start) for s in range(len(self._subpixels)) for start in starts]
+
+    def _groups(self, key: tuple[int, int]) -> tuple[_RayGroup, ...]:
+        cached = self._chunks.get(key)
         if cached is not None:
             return cached
         g = self.geometry
+        sub, start = key
         stop = min(start + self._angles_per_chunk, g.num_angles)
-        origins, directions = ray_bundle(g.with_angles(g.angles[start:stop]))
+        origins, directions = ray_bundle(
+            g.with_angles(g.angles[start:stop]), subpixel=self._subpixels[sub]
+        )
         if g.ndim == 2:  # rays in the z = 0 plane
             origins = np.concatenate([origins, np.zeros_like(origins[..., :1])], axis=-1)
             directions = np.concatenate([directions, np.zeros_like(directions[..., :1])], axis=-1)
         o = torch.from_numpy(origins.reshape(-1, 3))
         d = torch.from_numpy(directions.reshape(-1, 3))
         steep = d[:, 1].abs() >= d[:, 0].abs()
+        share = 1.0 / len(self._subpixels)
         groups = tuple(
             _ray_group(
-                o, d, torch.nonzero(mask)[:, 0], self._vol_shape, self._voxel, along_y, self.device
+                o,
+                d,
+                torch.nonzero(mask)[:, 0],
+                self._vol_shape,
+                self._voxel,
+                along_y,
+                self.device,
+                share,
             )
             for mask, along_y in ((steep, True), (~steep, False))
         )
         if self._cache_chunks:
-            self._chunks[start] = groups
+            self._chunks[key] = groups
         return groups
 
     def _check(
@@ -108,15 +128,15 @@ class RayDrivenProjector(LinearOperator):
         by_rows = vol.permute(2, 0, 1, 3).contiguous()
         by_cols = vol.permute(3, 0, 1, 2).contiguous()
         out = torch.zeros((b, n_a * n_r * n_c), device=self.device)
-        for start in range(0, n_a, self._angles_per_chunk):
-            offset = start * n_r * n_c
-            for group, planes in zip(self._groups(start), (by_rows, by_cols), strict=True):
+        for key in self._chunk_keys():
+            offset = key[1] * n_r * n_c
+            for group, planes in zip(self._groups(key), (by_rows, by_cols), strict=True):
                 if group.index.numel() == 0:
                     continue
                 samples = F.grid_sample(
                     planes, group.grid, mode="bilinear", padding_mode="zeros", align_corners=False
                 )  # (planes, b, rays, 1)
-                out[:, offset + group.index] = samples.sum(dim=0)[..., 0] * group.weight
+                out[:, offset + group.index] += samples.sum(dim=0)[..., 0] * group.weight
         return out.reshape(*batch, *self.range_shape)
 
     def _adjoint(self, proj: torch.Tensor, batch: tuple) -> torch.Tensor:
@@ -126,9 +146,9 @@ class RayDrivenProjector(LinearOperator):
         flat = proj.reshape(b, -1)
         by_rows = torch.zeros((ny, b, nz, nx), device=self.device)
         by_cols = torch.zeros((nx, b, nz, ny), device=self.device)
-        for start in range(0, n_a, self._angles_per_chunk):
-            offset = start * n_r * n_c
-            for group, planes in zip(self._groups(start), (by_rows, by_cols), strict=True):
+        for key in self._chunk_keys():
+            offset = key[1] * n_r * n_c
+            for group, planes in zip(self._groups(key), (by_rows, by_cols), strict=True):
                 if group.index.numel() == 0:
                     continue
                 per_ray = flat[:, offset + group.index] * group.weight  # (b, rays)
@@ -149,8 +169,10 @@ def _ray_group(
     voxel: tuple[float, ...],
     along_y: bool,
     device: torch.device,
+    share: float = 1.0,
 ) -> _RayGroup:
-    """Sample coordinates of rays ``index`` on every row plane (``along_y``) or column plane."""
+    """Sample coordinates of rays ``index`` on every row plane (``along_y``) or column plane;
+    ``share`` scales the weights (1 / rays per detector pixel)."""
     nz, ny, nx = shape
     vz, vy, vx = voxel
     o, d = o[index], d[index]
@@ -183,5 +205,5 @@ def _ray_group(
             b.float().to(device)[None, :],
             out=grid[:, :, 0, axis],
         )
-    weight = v_dom * inv.abs()
+    weight = v_dom * inv.abs() * share
     return _RayGroup(index.to(device), grid, weight.float().to(device))

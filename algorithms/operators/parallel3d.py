@@ -8,6 +8,7 @@ import torch
 from algorithms.geometry import Parallel3D
 from algorithms.operators._projector2d import system_matrix_2d
 from algorithms.operators._sparse import csr_apply, to_torch_csr
+from algorithms.operators._subpixels import row_offsets
 from algorithms.operators.base import LinearOperator, resolve_device
 
 
@@ -15,20 +16,23 @@ def row_interpolation(geometry: Parallel3D) -> np.ndarray | None:
     """(rows, nz) weights taking volume slices to detector rows, or None when rows == slices.
 
     Rays are horizontal, so detector row r sees the volume at height v_r: linear interpolation
-    between the two nearest slice centres (zero outside the volume), times nothing else.
+    between the two nearest slice centres (zero outside the volume). A row taller than a slice
+    averages several heights across its pitch (``_subpixels``), so that no slice is skipped.
     """
     nz = geometry.volume.shape[0]
     vz = geometry.volume.voxel_size[0]
-    v = geometry.det_row_centers()
-    if len(v) == nz and np.isclose(geometry.det_spacing[0], vz):
+    if geometry.one_slice_per_row:
         return None
-    pos = v / vz + (nz - 1) / 2.0  # fractional slice index of each detector row
-    k0 = np.floor(pos).astype(np.int64)
-    w1 = pos - k0
-    weights = np.zeros((len(v), nz))
-    for k, w in ((k0, 1.0 - w1), (k0 + 1, w1)):
-        ok = (k >= 0) & (k < nz)
-        weights[np.nonzero(ok)[0], k[ok]] += w[ok]
+    offsets = row_offsets(geometry)
+    weights = np.zeros((geometry.det_rows, nz))
+    for offset in offsets:
+        v = geometry.det_row_centers() + offset * geometry.det_spacing[0]
+        pos = v / vz + (nz - 1) / 2.0  # fractional slice index of each detector row
+        k0 = np.floor(pos).astype(np.int64)
+        w1 = pos - k0
+        for k, w in ((k0, 1.0 - w1), (k0 + 1, w1)):
+            ok = (k >= 0) & (k < nz)
+            np.add.at(weights, (np.nonzero(ok)[0], k[ok]), w[ok] / len(offsets))
     return weights
 
 

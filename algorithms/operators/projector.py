@@ -8,6 +8,7 @@ import torch
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D
 from algorithms.operators._raydriven import RayDrivenProjector
+from algorithms.operators._subpixels import rays_per_pixel
 from algorithms.operators.base import LinearOperator
 from algorithms.operators.cone3d import Cone3DProjector
 from algorithms.operators.fan2d import Fan2DProjector
@@ -22,9 +23,13 @@ Method = Literal["auto", "matrix", "matrix-free"]
 
 
 def matrix_entries(geometry: Geometry) -> int:
-    """Upper bound of the non-zeros of the (2D or per-slice) Joseph system matrix."""
+    """Upper bound of the non-zeros of the (2D or per-slice) Joseph system matrix.
+
+    k rays per detector pixel one voxel apart share entries: k + 1 per plane instead of 2 k.
+    """
     if isinstance(geometry, Parallel2D | Fan2D):
-        return geometry.num_angles * geometry.det_count * 2 * max(geometry.volume.shape)
+        per_plane = rays_per_pixel(geometry)[0] + 1
+        return geometry.num_angles * geometry.det_count * per_plane * max(geometry.volume.shape)
     if isinstance(geometry, Parallel3D):
         return matrix_entries(geometry.slice_geometry())
     return 0  # cone3d never stores a matrix

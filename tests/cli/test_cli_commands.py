@@ -233,3 +233,28 @@ def test_center_offset_widens_the_default_detector(tmp_path: Path, capsys) -> No
         data = f["exchange/data"][()]
     assert data.shape == (12, 1, 38)
     assert np.abs(data[..., [0, -1]]).max() < 1e-6  # nothing reaches the outermost columns
+
+
+def test_simulate_warns_when_the_phantom_outgrows_a_thin_volume(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    geometry = {
+        "version": 1,
+        "type": "parallel3d",
+        "angles_deg": {"start": 0, "stop": 180, "count": 4},
+        "detector": {"rows": 4, "cols": 16, "spacing": [1.0, 1.0]},
+        "volume": {"shape": [4, 16, 16], "voxel_size": 1.0},
+    }
+    g = tmp_path / "thin.json"
+    g.write_text(json.dumps(geometry))
+    code, out, err = _run(
+        ["simulate", "shepp_logan_3d", "-o", str(tmp_path / "t.h5"), "--geometry", str(g)], capsys
+    )
+    assert code == 0, err
+    (note,) = json.loads(out)["warnings"]
+    assert "z = " in note and "not in the truth" in note
+    assert "warning" in err
+    code, out, _ = _run(
+        ["simulate", "shepp_logan_3d", "-o", str(tmp_path / "c.h5"), "--size", "16"], capsys
+    )
+    assert code == 0 and json.loads(out)["warnings"] == []  # a cube holds the whole phantom

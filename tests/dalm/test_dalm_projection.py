@@ -100,10 +100,12 @@ def test_alm_projection_agrees_with_image_projector_on_fine_raster(rng):
         volume=VolumeGrid(shape=(n, n), voxel_size=(1.0, 1.0)),
     )
     fine_grid = VolumeGrid(shape=(2 * n, 2 * n), voxel_size=(0.5, 0.5))
-    fine = Parallel2D(angles=coarse.angles, det_count=48, volume=fine_grid)
+    # the mesh projector samples each pixel's centre ray; a half-pitch detector of 95 pixels has
+    # one ray per voxel (no supersampling) and every second one on a coarse pixel's centre
+    fine = Parallel2D(angles=coarse.angles, det_count=95, det_spacing=0.5, volume=fine_grid)
     op = make_projector(fine)
     image = torch.as_tensor(alm.image((2 * n, 2 * n), supersample=4))
-    by_image = op.forward(image).numpy().astype(np.float64)
+    by_image = op.forward(image).numpy().astype(np.float64)[:, ::2]
     by_mesh, _ = project_alm(alm, DetectorModel.from_geometry(coarse))
     rel = np.linalg.norm(by_image - by_mesh) / np.linalg.norm(by_mesh)
     assert rel < 0.02

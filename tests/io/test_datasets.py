@@ -227,6 +227,18 @@ def test_auto_centre_on_a_limited_arc_uses_the_centre_of_mass_fit(tmp_path: Path
     assert abs(ds.meta["center_offset_used"] + 1.5) < 0.5
 
 
+def test_auto_centre_of_a_fan_short_scan_uses_conjugate_rays(tmp_path: Path) -> None:
+    # the centre-of-mass fit, used before, was 1.9 px off on this 230-degree short scan
+    geo = default_geometry("fan2d", size=64, angles=115, arc_deg=230).with_center_offset(2.0)
+    sim = simulate("shepp_logan", SimulationRequest(geometry=geo))
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    write_data_exchange(tmp_path / "s.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
+    ds = load_dataset(tmp_path / "s.h5")
+    assert ds.meta["center_offset_method"] == "fan-conjugate"
+    assert abs(ds.meta["center_offset_used"] - 2.0) < 0.1
+
+
 # ------------------------------------------------------------------ flats, darks and angles
 def _raw_exchange(path: Path, white: np.ndarray, dark: np.ndarray) -> None:
     counts = np.full((len(THETA), 1, 16), 500.0, np.float32)

@@ -123,6 +123,23 @@ def test_fan_center_offset_from_conjugate_rays(offset, rng) -> None:
     assert abs(estimate_center_offset(sino, truth.with_center_offset(0.0)) - offset) <= 0.5
 
 
+@pytest.mark.parametrize("offset,stop_deg", [(-3.3, 230.0), (2.6, 200.0)])
+def test_fan_short_scan_center_offset_from_conjugate_rays(offset, stop_deg, rng) -> None:
+    # 180 degrees plus the fan angle (about 30 degrees here) and a little more: only the rays
+    # whose conjugates fall inside the arc are compared
+    angles = tuple(math.radians(stop_deg * k / 115) for k in range(115))
+    truth = Fan2D(
+        angles=angles,
+        det_count=100,
+        source_origin=100.0,
+        origin_detector=50.0,
+        center_offset=offset,
+        volume=GRID,
+    )
+    sino = _noisy_sinogram(truth, rng)
+    assert abs(estimate_center_offset(sino, truth.with_center_offset(0.0)) - offset) <= 0.1
+
+
 def test_cone_center_offset_from_the_central_row(rng) -> None:
     grid = VolumeGrid(shape=(8, 64, 64), voxel_size=(1.0, 1.0, 1.0))
     truth = Cone3D(
@@ -143,13 +160,13 @@ def test_cone_center_offset_from_the_central_row(rng) -> None:
 
 def test_center_estimation_rejects_what_it_cannot_do() -> None:
     fan = Fan2D(
-        angles=tuple(np.linspace(0, np.pi, 20)),
+        angles=tuple(np.linspace(0, 0.8 * np.pi, 20)),
         det_count=8,
         source_origin=10,
         origin_detector=5,
         volume=GRID,
     )
-    with pytest.raises(ValueError, match="full turn"):
+    with pytest.raises(ValueError, match="half turn"):
         estimate_center_offset(np.zeros((20, 8)), fan)
     sparse = Parallel2D(angles=tuple(np.linspace(0, 1.0, 10)), det_count=8, volume=GRID)
     with pytest.raises(ValueError, match="180"):
