@@ -71,13 +71,10 @@ def submit_job(
     idempotency_key: str | None,
     settings: Settings,
     store: Store,
+    storage: Storage,
     executor: Executor,
 ) -> tuple[JobRow, bool]:
     """Create and enqueue a job; returns (job, created) where created is False for a replay."""
-    if idempotency_key:
-        existing = store.find_idempotent(principal.name, idempotency_key)
-        if existing is not None:
-            return existing, False
     entry = find(body.algorithm, settings.diagnostics or None)
     if entry is None:
         raise Problem(
@@ -95,8 +92,13 @@ def submit_job(
     # Stored and echoed under the public names (``lambda``, not the field ``lam``), as in the
     # catalogue's schema; the worker re-validates them by alias.
     params_json = params.model_dump(mode="json", by_alias=True)
+    if idempotency_key:
+        existing = store.find_idempotent(principal.name, idempotency_key)
+        if existing is not None:
+            return _replay(existing, body, entry.name, params_json, idempotency_key), False
     _iteration_limits(params_json, settings.max_iterations)
-    _check_references(params_json, principal, store)
+    _check_references(params_json, principal, store, storage)
+    _check_server_paths(params_json, settings)
     dataset = store.get_dataset(body.dataset_id)
     if dataset is None or (not principal.is_admin and dataset.owner != principal.name):
         raise Problem(
@@ -104,6 +106,10 @@ def submit_job(
             f"no dataset {body.dataset_id!r}",
             errors=[{"field": "dataset_id", "message": "not found"}],
         )
+    if body.geometry is not None:
+        from service.datasets_service import parse_geometry_field
+
+        parse_geometry_field(body.geometry)  # a broken override is named before it is compared
     effective = body.geometry if isinstance(body.geometry, dict) else (dataset.geometry or {})
     mismatch = entry.mismatch(
         str(dataset.shape.get("kind", "projections")), str(effective.get("type", ""))
@@ -158,7 +164,8 @@ def submit_job(
             f"at most {settings.max_active_jobs_per_key} active jobs per API key",
             headers={"Retry-After": "5"},
         )
-    queue = body.queue or ("gpu" if params_json.get("device") == "cuda" else entry.queue)
+    wants_gpu = params_json.get("device") == "cuda" and entry.uses_device
+    queue = body.queue or ("gpu" if wants_gpu else entry.queue)
     row = JobRow(
         id=new_id("job"),
         owner=principal.name,
@@ -181,7 +188,7 @@ def submit_job(
         existing = store.find_idempotent(principal.name, idempotency_key or "")
         if existing is None:
             raise
-        return existing, False
+        return _replay(existing, body, entry.name, params_json, idempotency_key or ""), False
     if slabs:
         children = []
         for lo, hi in slabs:
@@ -210,33 +217,89 @@ def submit_job(
 
 
 REFERENCE_PARAMS = {"calibration": "calibration.json"}
+# parameters naming a file on the server (command line: any path; service: allowed roots only)
+SERVER_PATH_PARAMS = ("library",)
 
 
-def _check_references(params: dict[str, Any], principal: Principal, store: Store) -> None:
+def _replay(
+    existing: JobRow, body: JobCreate, algorithm: str, params: dict[str, Any], key: str
+) -> JobRow:
+    """The job an Idempotency-Key already made, if this request is the same one; else 422.
+
+    Same means same algorithm, dataset, validated parameters (defaults filled in), geometry and
+    queue, so a retry replays while a different request under a reused key is refused (as in
+    the IETF Idempotency-Key draft) instead of silently answering with another job.
+    """
+    same = (
+        existing.algorithm == algorithm
+        and existing.dataset_id == body.dataset_id
+        and existing.params == params
+        and existing.geometry == body.geometry
+        and (body.queue is None or existing.queue == body.queue)
+    )
+    if not same:
+        raise Problem(
+            422,
+            f"Idempotency-Key {key!r} was already used for a different request (job "
+            f"{existing.id}); use a new key for a new job",
+            errors=[{"field": "Idempotency-Key", "message": "reused with a different request"}],
+        )
+    return existing
+
+
+def _reference_problem(key: str, message: str) -> Problem:
+    return Problem(
+        422, f"params.{key}: {message}", errors=[{"field": f"params.{key}", "message": message}]
+    )
+
+
+def _check_references(
+    params: dict[str, Any], principal: Principal, store: Store, storage: Storage
+) -> None:
     """A reference parameter (e.g. ``calibration``) names a succeeded job of the same owner.
 
     The id scheme: the id of the job that wrote the artifact (``job_...``), or
     ``job_.../<artifact name>``; workers resolve it to the file with ``ctx.resolve_reference``.
+    The artifact must exist now, so a wrong reference fails at submission, not in the worker.
     """
-    for key, artifact in REFERENCE_PARAMS.items():
+    for key, default_artifact in REFERENCE_PARAMS.items():
         value = params.get(key)
         if not isinstance(value, str) or not value:
             continue
         job_id, _, name = value.partition("/")
+        if not job_id.startswith("job_"):
+            raise _reference_problem(
+                key, f"the service takes a job id (job_...) here, not {value[:80]!r}"
+            )
         row = store.get_job(job_id)
         if row is None or (not principal.is_admin and row.owner != principal.name):
-            raise Problem(
-                422,
-                f"params.{key}: no job {job_id!r}",
-                errors=[{"field": f"params.{key}", "message": "unknown job"}],
-            )
+            raise _reference_problem(key, f"no job {job_id!r}")
         if row.state != "succeeded":
-            raise Problem(
-                422,
-                f"params.{key}: job {job_id} is {row.state}, not succeeded",
-                errors=[{"field": f"params.{key}", "message": "not succeeded"}],
-            )
-        del name, artifact  # the artifact's presence is checked by the worker when it resolves it
+            raise _reference_problem(key, f"job {job_id} is {row.state}, not succeeded")
+        artifact = name or default_artifact
+        if storage.artifact_path(job_id, artifact) is None:
+            raise _reference_problem(key, f"job {job_id} has no artifact {artifact!r}")
+
+
+def _check_server_paths(params: dict[str, Any], settings: Settings) -> None:
+    """Parameters naming server files obey the registration rule: only under allowed roots,
+    answered before any existence check, so that jobs cannot read or probe other files."""
+    from service.datasets_service import resolve_registration
+
+    for key in SERVER_PATH_PARAMS:
+        value = params.get(key)
+        if not isinstance(value, str) or not value:
+            continue
+        try:
+            resolve_registration(value, settings.allowed_roots)
+        except Problem as exc:
+            detail = exc.detail
+            if exc.status == 403 and not settings.allowed_roots:
+                detail = (
+                    "reading server files is disabled (set TOMOSEG_ALLOWED_ROOTS); "
+                    "give materials and rules inline"
+                )
+            raise _reference_problem(key, detail) from None
 
 
 def _slab_plan(

@@ -239,7 +239,9 @@ def fit_siren(
 
     Data are divided by c = max|p̂| / 2 and lengths by the domain scale s, so the network learns
     g = f s / c of order 1 on (-1, 1)^d; the returned function undoes both. ``callback`` gets an
-    ``IterationState`` every ``settings.report_every`` iterations (True stops the fit early).
+    ``IterationState`` every iteration (True stops the fit early): every ``settings.report_every``
+    iterations with the figures averaged since the last record (those go to the convergence
+    record), in between with the step's own.
     """
     settings = settings or FitSettings()
     dev = resolve_device(device)
@@ -338,28 +340,45 @@ def fit_siren(
         loss.backward()
         optimiser.step()
 
-        totals["loss"] += float(loss.detach())
-        totals["data"] += float(data_term.detach())
-        totals["regulariser"] += float(reg.detach())
+        step = {
+            "loss": float(loss.detach()),
+            "data": float(data_term.detach()),
+            "regulariser": float(reg.detach()),
+        }
+        for key, value in step.items():
+            totals[key] += value
         window += 1
-        if it % settings.report_every == 0 or it == settings.iterations:
-            record = {"iteration": float(it)} | {k: v / window for k, v in totals.items()}
-            record["residual"] = math.sqrt(record["data"])
-            record["seconds"] = time.perf_counter() - start
-            records.append(record)
-            totals = dict.fromkeys(totals, 0.0)
-            window = 0
+        if it % settings.report_every and it != settings.iterations:
+            # between records the callback still sees every step (this batch's figures), so a
+            # cancellation lands within one iteration, not within report_every of them
             state = IterationState(
                 iteration=it,
                 iterations=settings.iterations,
-                metrics={k: v for k, v in record.items() if k != "iteration"},
+                metrics=step | {"residual": math.sqrt(max(step["data"], 0.0))},
                 estimate=function.sample,
                 stage="siren",
             )
             if notify(callback, state):
-                result.stopped_early = it < settings.iterations
-                result.iterations = it
+                result.stopped_early, result.iterations = True, it
                 break
+            continue
+        record = {"iteration": float(it)} | {k: v / window for k, v in totals.items()}
+        record["residual"] = math.sqrt(record["data"])
+        record["seconds"] = time.perf_counter() - start
+        records.append(record)
+        totals = dict.fromkeys(totals, 0.0)
+        window = 0
+        state = IterationState(
+            iteration=it,
+            iterations=settings.iterations,
+            metrics={k: v for k, v in record.items() if k != "iteration"},
+            estimate=function.sample,
+            stage="siren",
+        )
+        if notify(callback, state):
+            result.stopped_early = it < settings.iterations
+            result.iterations = it
+            break
         result.iterations = it
     model.eval()
     result.seconds = time.perf_counter() - start

@@ -40,6 +40,7 @@ def cgls(
     gamma = float(torch.sum(s * s))
     gamma0 = gamma
     reporter = IterationReporter(callback, iterations, stage="cgls")
+    data_norm = max(norm(data), 1e-30)
     stopped = False
     for it in range(1, iterations + 1):
         if gamma == 0.0:
@@ -61,6 +62,7 @@ def cgls(
             it,
             {
                 "residual": res_norm,
+                "relative_residual": res_norm / data_norm,
                 "objective": 0.5 * res_norm**2,
                 "normal_residual": gamma**0.5,
             },

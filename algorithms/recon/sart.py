@@ -11,7 +11,7 @@ import torch
 
 from algorithms.operators.base import LinearOperator
 from algorithms.progress import Callback
-from algorithms.recon.result import IterationReporter, ReconResult
+from algorithms.recon.result import IterationReporter, ReconResult, norm
 from algorithms.recon.sirt import safe_inverse
 
 SubsetOrder = Literal["random", "golden", "sequential"]
@@ -167,6 +167,7 @@ def sart(
         else x0.to(device=op.device, dtype=torch.float32).clone()
     )
     reporter = IterationReporter(callback, iterations, stage="sart")
+    data_norm = max(norm(data), 1e-30)
     stopped = False
     for sweep in range(1, iterations + 1):
         if sweep > 1 and order == "random":  # a fresh permutation each sweep
@@ -185,7 +186,11 @@ def sart(
         current = x
         if reporter.report(
             sweep,
-            {"residual": res_sq**0.5, "objective": 0.5 * res_sq},
+            {
+                "residual": res_sq**0.5,
+                "relative_residual": res_sq**0.5 / data_norm,
+                "objective": 0.5 * res_sq,
+            },
             estimate=lambda current=current: current,  # type: ignore[misc]
         ):
             stopped = True

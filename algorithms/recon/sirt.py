@@ -50,6 +50,7 @@ def sirt(
         else x0.to(device=op.device, dtype=torch.float32).clone()
     )
     reporter = IterationReporter(callback, iterations, stage="sirt")
+    data_norm = max(norm(data), 1e-30)
     stopped = False
     for it in range(1, iterations + 1):
         residual = data - op.forward(x)
@@ -60,7 +61,11 @@ def sirt(
         current = x
         if reporter.report(
             it,
-            {"residual": res_norm, "objective": 0.5 * res_norm**2},
+            {
+                "residual": res_norm,
+                "relative_residual": res_norm / data_norm,
+                "objective": 0.5 * res_norm**2,
+            },
             estimate=lambda current=current: current,  # type: ignore[misc]
         ):
             stopped = True

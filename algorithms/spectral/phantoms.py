@@ -71,9 +71,15 @@ class SpectralPhantom:
         return disks
 
     def labels(self) -> np.ndarray:
-        """Rod index + 1 per pixel centre (0 elsewhere), for tests and ground truth regions."""
+        """Rod index + 1 per pixel centre, the container wall (if any) len(rods) + 1, 0 elsewhere:
+        the ground-truth regions, consistent with ``image`` (nothing with attenuation is 0)."""
         rows, cols = np.mgrid[0 : self.size, 0 : self.size]
         labels = np.zeros((self.size, self.size), dtype=np.int32)
+        if self.container is not None:
+            half = (self.size - 1) / 2.0
+            r2 = (rows - half) ** 2 + (cols - half) ** 2
+            wall = (r2 <= self.container.outer_radius**2) & (r2 > self.container.inner_radius**2)
+            labels[wall] = len(self.rods) + 1
         for k, rod in enumerate(self.rods, start=1):
             inside = (rows - rod.center[0]) ** 2 + (cols - rod.center[1]) ** 2 <= rod.radius**2
             labels[inside] = k
@@ -242,9 +248,12 @@ def _provider(kind: str):  # noqa: ANN202 - returns the simulate provider
         ph = _on_grid(kind, geometry.volume, geometry.units, group)
         clean = ph.sinograms(geometry).astype(np.float32)
         labels = ph.labels().astype(np.uint8)
+        materials = [rod.material for rod in ph.rods]
+        if ph.container is not None:
+            materials.append(ph.container.material)
         attenuations = np.stack(
             [np.zeros(len(ph.edges_kev) - 1)]
-            + [rod.material.lac(ph.edges_kev) / per_cm_factor(ph.units) for rod in ph.rods]
+            + [m.lac(ph.edges_kev) / per_cm_factor(ph.units) for m in materials]
         ).astype(np.float32)
         return SimulatedData(
             geometry=geometry,
@@ -252,7 +261,7 @@ def _provider(kind: str):  # noqa: ANN202 - returns the simulate provider
             volume=ph.image(request.supersample),
             labels=labels,
             attenuations=attenuations,
-            materials=("air", *(rod.material.name for rod in ph.rods)),
+            materials=("air", *(m.name for m in materials)),
             energies_kev=bin_centers(ph.edges_kev),
             meta={
                 "energy_edges_kev": [float(e) for e in ph.edges_kev],

@@ -50,6 +50,7 @@ def create_job(
         idempotency_key=idempotency_key,
         settings=settings,
         store=store,
+        storage=storage,
         executor=executor,
     )
     public = job_public(store.get_job(row.id) or row, storage)

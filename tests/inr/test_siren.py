@@ -252,8 +252,27 @@ def test_callback_sees_progress_and_can_stop_the_fit():
     result = fit_siren(
         geometry, data, network=SirenConfig(width=16), settings=settings, callback=stop_at_20
     )
-    assert seen == [5, 10, 15, 20]
+    assert seen == list(range(1, 21))  # every step: a cancel lands within one iteration
     assert result.iterations == 20 and result.stopped_early
+    assert [r["iteration"] for r in result.convergence] == [5, 10, 15, 20]
+
+
+def test_a_cancellation_between_records_stops_the_fit_at_once():
+    geometry, data, _ = _disk_problem(16, 6)
+
+    class Cancelled(Exception):
+        pass
+
+    def cancel_at_7(state) -> bool:
+        if state.iteration == 7:
+            raise Cancelled
+        return False
+
+    settings = FitSettings(iterations=100, batch_size=32, samples=8, report_every=50)
+    with pytest.raises(Cancelled):
+        fit_siren(
+            geometry, data, network=SirenConfig(width=16), settings=settings, callback=cancel_at_7
+        )
 
 
 def test_fit_rejects_data_of_the_wrong_shape():

@@ -96,6 +96,12 @@ def test_siren_pipeline_writes_volume_weights_and_convergence(tmp_path, disk_dat
     assert np.array_equal(function.sample(upsample=2), volume)
     config = json.loads((tmp_path / "out" / CONFIG).read_text())
     assert config["network"]["width"] == 16 and config["settings"]["iterations"] == 20
+    # every value the preset filled in is reported, under the public parameter names
+    assert summary["settings"] == config["settings"]
+    assert {"lambda", "batch_size", "samples", "learning_rate", "stratified"} <= set(
+        summary["settings"]
+    )
+    assert "lam" not in summary["settings"]
     records = json.loads((tmp_path / "out" / "convergence.json").read_text())["records"]
     assert records and {"loss", "data", "regulariser"} <= set(records[-1])
     fractions = [e["fraction"] for e in events]
@@ -104,12 +110,17 @@ def test_siren_pipeline_writes_volume_weights_and_convergence(tmp_path, disk_dat
 
 
 def test_siren_pipeline_cancels_between_iterations(tmp_path, disk_dataset):
+    seen: list[int] = []
+
     def progress(**kw) -> None:
-        if kw["stage"] == "siren" and kw.get("iteration", 0) >= 10:
-            raise JobCancelled()
+        if kw["stage"] == "siren" and kw.get("iteration") is not None:
+            seen.append(kw["iteration"])
+            if kw["iteration"] >= 3:  # not a report iteration (every 10): cancels at once
+                raise JobCancelled()
 
     params = SirenParams(iterations=500, batch_size=16, samples=8, width=8, compile=False)
     ctx = JobContext(dataset_path=disk_dataset, outdir=tmp_path / "out", progress=progress)
     with pytest.raises(JobCancelled):
         load_pipeline(get_entry("siren"))(ctx, params)
+    assert seen == [1, 2, 3]
     assert not (tmp_path / "out" / "volume.h5").exists()

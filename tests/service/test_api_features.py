@@ -304,13 +304,23 @@ def test_reference_ids_resolve_to_artifacts(
     with pytest.raises(ValueError, match="not a succeeded job"):
         resolve("job_unknown")
     me = Principal("local", frozenset({"read", "submit"}))
-    _check_references({"calibration": job["id"]}, me, store)
-    with pytest.raises(Problem) as err:
-        _check_references({"calibration": "job_unknown"}, me, store)
-    assert err.value.status == 422 and err.value.extra["errors"][0]["field"] == "params.calibration"
+    _check_references({"calibration": f"{job['id']}/run.json"}, me, store, storage)
+    for bad, why in (
+        ("job_unknown", "no job"),
+        (job["id"], "no artifact 'calibration.json'"),  # a job that wrote no calibration
+        (f"{job['id']}/../../datasets", "no artifact"),
+        ("/etc/passwd", "takes a job id"),
+    ):
+        with pytest.raises(Problem) as err:
+            _check_references({"calibration": bad}, me, store, storage)
+        assert err.value.status == 422 and why in err.value.detail
+        assert err.value.extra["errors"][0]["field"] == "params.calibration"
     with pytest.raises(Problem):
         _check_references(
-            {"calibration": job["id"]}, Principal("other", frozenset({"read"})), store
+            {"calibration": f"{job['id']}/run.json"},
+            Principal("other", frozenset({"read"})),
+            store,
+            storage,
         )
 
 
@@ -367,3 +377,27 @@ def test_duplicate_delivery_on_the_last_attempt_leaves_the_healthy_run_alone(
     # Once that run's lease lapses too, the job has used its attempts.
     store.requeue(job.id, "worker lost", only_expired=False)
     assert store.claim(job.id, "w:2:1", lease_seconds=60, max_attempts=3) == "exhausted"
+
+
+def test_server_file_parameters_stay_inside_the_allowed_roots(settings: Settings) -> None:
+    """spectral's ``library`` names a server file: only under TOMOSEG_ALLOWED_ROOTS, and the
+    answer outside them does not depend on whether the file exists (no probing)."""
+    from service.errors import Problem
+    from service.jobs_service import _check_server_paths
+
+    root = settings.allowed_roots[0]
+    root.mkdir(parents=True, exist_ok=True)
+    inside = root / "library.json"
+    inside.write_text('{"materials": []}')
+    _check_server_paths({"library": str(inside)}, settings)
+    answers = []
+    for outside in ("/etc/passwd", "/nonexistent/x.json", "/root", f"{root}/../escape.json"):
+        with pytest.raises(Problem) as err:
+            _check_server_paths({"library": outside}, settings)
+        assert err.value.status == 422
+        assert err.value.extra["errors"][0]["field"] == "params.library"
+        answers.append(err.value.detail.replace(outside, "PATH"))
+    assert len(set(answers)) == 1 and "outside the allowed roots" in answers[0]
+    closed = settings.model_copy(update={"allowed_roots": []})
+    with pytest.raises(Problem, match="reading server files is disabled"):
+        _check_server_paths({"library": str(inside)}, closed)

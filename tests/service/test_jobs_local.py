@@ -121,6 +121,20 @@ def test_idempotency_key_returns_the_first_job(shared: Any) -> None:
     )
     assert again.status_code == 202 and again.json()["id"] == first["id"]
     assert again.headers.get("idempotent-replayed") == "true"
+    # the same key for a different request is refused, not answered with the first job
+    other = client.post(
+        "/v1/jobs",
+        json={
+            "dataset_id": dataset["id"],
+            "algorithm": "sleep",
+            "params": {"seconds_per_iteration": 0, "iterations": 7},
+        },
+        headers={"Idempotency-Key": "scan-42"},
+    )
+    assert other.status_code == 422, other.text
+    assert other.headers["content-type"].startswith("application/problem+json")
+    assert other.json()["errors"][0]["field"] == "Idempotency-Key"
+    assert first["id"] in other.json()["detail"]
     listed = [j["id"] for j in client.get("/v1/jobs", params={"page_size": 200}).json()["items"]]
     assert listed.count(first["id"]) == 1
     wait_state(client, first["id"], ("succeeded",))
@@ -273,6 +287,10 @@ def test_queue_routing_by_device_and_request(shared: Any) -> None:
     params = {"seconds_per_iteration": 0, "iterations": 1}
     forced = submit_job(client, dataset["id"], "sleep", params, queue="gpu")
     assert forced["queue"] == "gpu"
+    # DALM runs on the CPU whatever device says: it must not wait for a GPU worker
+    dalm = submit_job(client, dataset["id"], "dalm", {"device": "cuda", "iterations": 1})
+    assert dalm["queue"] == "cpu"
+    client.post(f"/v1/jobs/{dalm['id']}/cancel")
     hook = client.post(
         "/v1/jobs",
         json={
@@ -284,6 +302,7 @@ def test_queue_routing_by_device_and_request(shared: Any) -> None:
     assert hook.status_code == 422 and "WEBHOOK_SECRET" in hook.json()["detail"]
     for job in (cuda, cpu, forced):
         wait_state(client, job["id"], ("succeeded", "failed"))
+    wait_state(client, dalm["id"], ("succeeded", "failed", "cancelled"), timeout=60)
 
 
 def test_geometry_given_with_the_dataset_reaches_its_jobs(shared: Any, tmp_path: Path) -> None:

@@ -185,3 +185,21 @@ def test_a_calibration_edited_after_it_was_made_is_refused(calibration_file, tmp
             JobContext(dataset_path=data, outdir=tmp_path / "o"),
             SpectralParams(calibration=str(edited)),
         )
+
+
+def test_bag_truth_labels_its_container_wall() -> None:
+    """The truth file's labels, image and materials agree: the PMMA wall is a region too."""
+    from algorithms.simulate import SimulationRequest, default_geometry, simulate
+
+    sim = simulate("spectral-bag", SimulationRequest(geometry=default_geometry(size=64, angles=8)))
+    assert sim.labels is not None and sim.volume is not None and sim.materials is not None
+    wall = sim.materials.index("PMMA")
+    assert wall == int(sim.labels.max())
+    mean = sim.volume.mean(axis=0)
+    # every pixel wholly inside some material (away from the partial-area rims) is labelled
+    covered = mean > 0.5 * float(mean[sim.labels == wall].max())
+    interior = covered & (np.abs(np.gradient(mean)[0]) + np.abs(np.gradient(mean)[1]) < 1e-9)
+    assert interior.any() and np.all(sim.labels[interior] > 0)
+    np.testing.assert_allclose(
+        sim.attenuations[wall], sim.volume[:, sim.labels == wall].max(axis=1), rtol=1e-5
+    )

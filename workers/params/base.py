@@ -7,19 +7,31 @@ import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator
+from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator, model_validator
 
 InputKind = Literal["projections", "spectral"]
 Queue = Literal["cpu", "gpu"]
 ALL_GEOMETRIES = ("parallel2d", "fan2d", "parallel3d", "cone3d")
 
 
-class AlgorithmParams(BaseModel):
-    """Parameters of one algorithm: unknown fields are rejected (the API answers 422 naming them)."""
+class StrictParams(BaseModel):
+    """A parameter object (top level or nested): unknown fields, NaN/Inf and values of another
+    JSON kind than declared are rejected (the API answers 422 naming them)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
-    device: Literal["cpu", "cuda"] = "cpu"
+    @model_validator(mode="before")
+    @classmethod
+    def _name_or_alias(cls, data: Any) -> Any:
+        """``lambda`` and its synonym ``lam`` both given: say so (pydantic would call one of
+        them an unknown field)."""
+        if isinstance(data, dict):
+            for name, field in cls.model_fields.items():
+                if field.alias and field.alias != name and name in data and field.alias in data:
+                    raise ValueError(
+                        f"give either {field.alias!r} or its synonym {name!r}, not both"
+                    )
+        return data
 
     @field_validator("*", mode="before")
     @classmethod
@@ -36,6 +48,12 @@ class AlgorithmParams(BaseModel):
         else:
             _check_kind(value, _leaf_types(annotation))
         return value
+
+
+class AlgorithmParams(StrictParams):
+    """Parameters of one algorithm: unknown fields are rejected (the API answers 422 naming them)."""
+
+    device: Literal["cpu", "cuda"] = "cpu"
 
 
 def _check_kind(value: Any, allowed: set[Any]) -> None:
@@ -99,6 +117,10 @@ class AlgorithmEntry:
     takes_rows: bool = False
     # The geometry types (contract v1 ``type``) the pipeline accepts; checked before a job runs.
     geometry_types: tuple[str, ...] = ALL_GEOMETRIES
+    # False when the pipeline runs on the CPU whatever ``device`` says (DALM): such jobs are not
+    # routed to the gpu queue for device=cuda, where a deployment without GPU workers would
+    # leave them queued.
+    uses_device: bool = True
 
     def mismatch(self, kind: str, geometry_type: str) -> tuple[str, str] | None:
         """Why data of ``kind`` with a ``geometry_type`` geometry cannot run: (field, message)."""

@@ -8,6 +8,8 @@ from pydantic import ConfigDict, Field
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams
 
+VERSION = "1.2.0"
+
 
 class DALMParams(AlgorithmParams):
     """Deformable attenuation-labelled mesh (paper A); defaults from its §VI-B. Lengths in pixels."""
@@ -61,7 +63,8 @@ class DALMParams(AlgorithmParams):
 ENTRIES = [
     AlgorithmEntry(
         name="dalm",
-        version="1.2.0",
+        version=VERSION,
+        uses_device=False,
         summary="DALM: multi-material 2D segmentation from the sinogram with topology changes",
         params=DALMParams,
         pipeline="workers.pipelines.dalm:run",

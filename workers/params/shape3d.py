@@ -4,9 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, ValidationInfo, field_validator
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams
+
+VERSION = "1.0.0"
 
 
 class Shape3DParams(AlgorithmParams):
@@ -114,7 +116,8 @@ class Shape3DParams(AlgorithmParams):
         float, Field(ge=0.0, le=1e4, description="lambda of the large-steps preconditioner")
     ] = 20.0
     remesh_at: Annotated[
-        list[int], Field(max_length=16, description="iterations of isotropic remeshing")
+        list[Annotated[int, Field(ge=1, le=5000)]],
+        Field(max_length=16, description="iterations of isotropic remeshing (1-5000)"),
     ] = [60, 120, 180]
     target_faces: Annotated[
         int, Field(ge=100, le=500_000, description="faces after the first remesh")
@@ -149,25 +152,38 @@ class Shape3DParams(AlgorithmParams):
     )
     voxelize: bool = Field(False, description="also write segmentation.h5 on the volume grid")
 
-    @model_validator(mode="after")
-    def _known_attenuations(self) -> Shape3DParams:
-        if self.attenuations is not None and any(m < 0 for m in self.attenuations):
+    @field_validator("attenuations")
+    @classmethod
+    def _one_attenuation_per_label(
+        cls, values: list[float] | None, info: ValidationInfo
+    ) -> list[float] | None:
+        if values is None:
+            return None
+        if any(m < 0 for m in values):
             raise ValueError("attenuations must be >= 0")
-        if not self.fit_attenuations and self.attenuations is None:
-            raise ValueError("fit_attenuations=false needs the attenuations")
-        expected = {"sphere": 1, "torus": 1, "nested": 2}[self.template]
-        if self.attenuations is not None and len(self.attenuations) != expected:
+        template = info.data.get("template")
+        expected = {"sphere": 1, "torus": 1, "nested": 2}.get(str(template))
+        if expected is not None and len(values) != expected:
             raise ValueError(
-                f"template {self.template!r} has {expected} label(s): "
-                f"{expected} attenuation(s) expected, got {len(self.attenuations)}"
+                f"template {template!r} has {expected} label(s): "
+                f"{expected} attenuation(s) expected, got {len(values)}"
             )
-        return self
+        return values
+
+    @field_validator("fit_attenuations")
+    @classmethod
+    def _fixed_needs_values(cls, fit: bool, info: ValidationInfo) -> bool:
+        # attenuations is declared before this field, so it is validated and in info.data
+        # unless it failed (then that error is the one to report)
+        if not fit and "attenuations" in info.data and info.data["attenuations"] is None:
+            raise ValueError("fit_attenuations=false needs the attenuations")
+        return fit
 
 
 ENTRIES = [
     AlgorithmEntry(
         name="shape3d",
-        version="1.0.0",
+        version=VERSION,
         summary="Shape from projections: closed surfaces and attenuations fitted to 3D projections",
         params=Shape3DParams,
         pipeline="workers.pipelines.shape3d:run",

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from workers.params.base import AlgorithmEntry, AlgorithmParams
+from workers.params.base import AlgorithmEntry, AlgorithmParams, StrictParams
 
 PIPELINE = "workers.pipelines.spectral:run"
 VERSION = "1.1.0"  # 1.1.0: calibration warnings, regions flag an extrapolated Zeff
@@ -54,6 +55,53 @@ class ReferenceMaterial(BaseModel):
 
         mass_fractions(formula)
         return formula
+
+
+class AlarmBox(StrictParams):
+    """A (rho_e, Zeff) box that alarms: around named library materials, or numeric ranges."""
+
+    name: Annotated[str, Field(max_length=200)] | None = None
+    materials: (
+        Annotated[
+            list[Annotated[str, Field(min_length=1, max_length=200)]],
+            Field(min_length=1, max_length=200),
+        ]
+        | None
+    ) = Field(None, description="library materials the box is drawn around")
+    margin: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        0.02, description="relative margin around the materials' (rho_e, Zeff)"
+    )
+    rho_e: tuple[float, float] | None = Field(None, description="[low, high] mol e-/cm^3")
+    z_eff: tuple[float, float] | None = Field(None, description="[low, high]")
+    zeff_exponent: Annotated[float, Field(gt=0.0, le=20.0)] | None = Field(
+        None, description="Zeff convention of numeric ranges (applied only when it matches)"
+    )
+
+    @model_validator(mode="after")
+    def _materials_or_ranges(self) -> AlarmBox:
+        if self.materials is None and (self.rho_e is None or self.z_eff is None):
+            raise ValueError("a box needs 'materials' or both 'rho_e' and 'z_eff' ranges")
+        for name, bounds in (("rho_e", self.rho_e), ("z_eff", self.z_eff)):
+            if bounds is not None and not (math.isfinite(bounds[0]) and bounds[0] <= bounds[1]):
+                raise ValueError(f"{name} must be [low, high] with low <= high")
+        return self
+
+
+class AlarmRules(StrictParams):
+    """Alarm rules overriding the defaults field by field (``algorithms.spectral.library``)."""
+
+    threat_categories: (
+        Annotated[list[Annotated[str, Field(min_length=1, max_length=100)]], Field(max_length=50)]
+        | None
+    ) = Field(None, description="material categories that alarm (threat, simulant)")
+    max_match_distance: Annotated[float, Field(gt=0.0, le=10.0)] | None = Field(
+        None, description="relative (rho_e, Zeff) distance within which a region matches"
+    )
+    boxes: Annotated[list[AlarmBox], Field(max_length=100)] | None = None
+    max_lac_per_cm: Annotated[float, Field(gt=0.0, le=1e4)] | None = Field(
+        None, description="a region denser than this hides what lies behind it: abort"
+    )
+    min_region_pixels: Annotated[int, Field(ge=1, le=1_000_000)] | None = None
 
 
 class _Reconstruction(AlgorithmParams):
@@ -118,14 +166,26 @@ class SpectralParams(_Reconstruction):
     min_region_pixels: Annotated[int, Field(ge=1, le=1_000_000)] | None = Field(
         None, description="smallest region classified (default: the rules' value, 20)"
     )
-    materials: list[dict[str, Any]] | None = Field(
+    materials: Annotated[list[dict[str, Any]], Field(max_length=500)] | None = Field(
         None, description="extra library materials {name, formula, density, category}"
     )
     library: Annotated[str, Field(max_length=1000)] | None = Field(
-        None, description="JSON file {materials: [...], rules: {...}} extending the library"
+        None,
+        description="JSON file {materials: [...], rules: {...}} extending the library (service: "
+        "only under TOMOSEG_ALLOWED_ROOTS)",
     )
-    rules: dict[str, Any] | None = Field(None, description="alarm rules overriding the defaults")
+    rules: AlarmRules | None = Field(None, description="alarm rules overriding the defaults")
     maps: bool = Field(False, description="also write per-pixel rho_e and Zeff maps")
+
+    @field_validator("materials")
+    @classmethod
+    def _valid_materials(cls, entries: list[dict[str, Any]] | None) -> list[dict[str, Any]] | None:
+        """Unknown fields, formulas and densities are checked now, not after the reconstruction."""
+        from algorithms.spectral.library import load_materials
+
+        if entries is not None:
+            load_materials(entries)
+        return entries
 
 
 # parallel3d data are reconstructed at one detector row (parameter ``row``); cone3d is not offered.

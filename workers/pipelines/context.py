@@ -61,8 +61,16 @@ class JobContext:
         def _cb(state: IterationState) -> bool:
             if state.iteration % every == 0 or state.iteration == state.iterations:
                 frac = lo + (hi - lo) * min(1.0, state.iteration / max(1, state.iterations))
+                # the data misfit relative to the data where the method tracks it (same meaning
+                # across algorithms), else the method's own residual
+                relative = state.metrics.get("relative_residual")
                 residual = state.metrics.get("residual")
-                msg = f"residual {residual:.4g}" if residual is not None else ""
+                if relative is not None:
+                    msg = f"relative residual {relative:.4g}"
+                elif residual is not None:
+                    msg = f"residual {residual:.4g}"
+                else:
+                    msg = ""
                 self.progress(
                     stage=stage or state.stage,
                     fraction=frac,

@@ -42,6 +42,10 @@ def resolve_settings(params: SirenParams) -> tuple[str, FitSettings]:
     return preset, replace(PRESETS[preset], seed=params.seed, **overrides)
 
 
+def _public_names(settings: dict[str, Any]) -> dict[str, Any]:
+    return {("lambda" if key == "lam" else key): value for key, value in settings.items()}
+
+
 def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
     """Fit the SIREN to ``ctx.dataset_path`` (``ctx.geometry`` overriding) and write ``volume.h5``
     (sampled ``upsample`` times finer), the weights (safetensors + JSON config) and
@@ -66,6 +70,8 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
         depth=params.depth,
         omega=params.omega,
     )
+    if settings.compile:  # the first step compiles (tens of seconds): say so, not "load"
+        ctx.progress(stage="siren", fraction=_LOAD, message="compiling the network step")
     result = fit_siren(
         ds.geometry,
         np.asarray(ds.data, dtype=np.float32),
@@ -81,7 +87,8 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
 
     ctx.progress(stage="write", fraction=0.95, message="volume.h5")
     params_json = params.model_dump(mode="json", by_alias=True)
-    resolved = {"preset": preset, **settings.to_dict()}
+    # under the parameters' public names (``lambda``, not the dataclass field ``lam``)
+    resolved = {"preset": preset, **_public_names(settings.to_dict())}
     # The file's geometry describes the grid actually sampled (finer with ``upsample``).
     geometry_json = dict(ds.geometry_json)
     geometry_json["volume"] = {"shape": list(grid.shape), "voxel_size": list(grid.voxel_size)}
@@ -106,6 +113,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
         "algorithm": "siren",
         "algorithm_version": entry.version,
         "preset": preset,
+        "settings": resolved,
         "shape": list(volume.shape),
         "iterations": result.iterations,
         "stopped_early": result.stopped_early,

@@ -64,6 +64,11 @@ def _load_spectral(ctx: JobContext, row: int | None) -> tuple[Dataset, np.ndarra
         geometry = geometry.slice_geometry()
     elif data.ndim != 3:
         raise DatasetError(f"cannot use spectral data of shape {data.shape} with a {geometry.type}")
+    elif row is not None:
+        raise DatasetError(
+            f"row {row} was given but {geometry.type} data have a single detector row; "
+            "row applies to parallel3d data only"
+        )
     return dataset, np.ascontiguousarray(data), geometry
 
 
@@ -197,6 +202,8 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
         "rho_e_mean_abs_relative": calibration.residuals["rho_e_mean_abs_relative"],
         "z_eff_mean_abs_relative": calibration.residuals["z_eff_mean_abs_relative"],
         "warnings": calibration.residuals.get("warnings", []),
+        "lambda_used": params.lambda_value(),
+        "iterations": len(records),
         "seconds": time.perf_counter() - start,
     }
 
@@ -235,8 +242,8 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
     start = time.perf_counter()
     calibration, calibration_id = load_calibration(ctx, params.calibration)
     library, rules = build_library(params.materials, params.library)
-    if params.rules:
-        rules.update(params.rules)
+    if params.rules is not None:
+        rules.update(params.rules.model_dump(exclude_none=True))
     if params.min_region_pixels is not None:
         rules["min_region_pixels"] = params.min_region_pixels
     ctx.progress(stage="load", fraction=0.0)
