@@ -64,6 +64,12 @@ def test_pipeline_writes_artifacts(sl2d, tmp_path: Path, params, min_psnr: float
     assert conv["algorithm"] == summary["algorithm"]
     if not isinstance(params, FBPParams):
         assert len(conv["records"]) >= 1 and conv["records"][-1]["residual"] is not None
+    if isinstance(params, SIRTParams | SARTParams | CGLSParams):
+        # the data misfit relative to the data: the same meaning in every method's records
+        last = conv["records"][-1]["relative_residual"]
+        assert last == pytest.approx(summary["final_relative_residual"], rel=0.2)
+    if isinstance(params, SARTParams):  # subsets=None resolved and reported
+        assert summary["subsets_used"] == 45
 
 
 @pytest.mark.parametrize(

@@ -89,7 +89,7 @@ def _iterative(
             nonneg=params.nonneg,
             callback=callback,
         )
-        return res, {}
+        return res, {"subsets_used": params.subsets or int(op.range_shape[0])}
     if isinstance(params, CGLSParams):
         return cgls(op, y, iterations=params.iterations, tol=params.tol, callback=callback), {}
     if isinstance(params, TVParams):
