@@ -35,6 +35,15 @@ def _check_distances(source_origin: float, origin_detector: float) -> None:
         raise ValueError(f"origin_detector must be >= 0, got {origin_detector!r}")
 
 
+def _check_axis_on_detector(center_offset: float, columns: int) -> None:
+    """The rotation axis must project onto the detector (|offset| <= half its width in pixels)."""
+    if abs(center_offset) > columns / 2.0:
+        raise ValueError(
+            f"center_offset {center_offset:g} puts the rotation axis outside the {columns}-pixel "
+            f"detector (at most ±{columns / 2:g} pixels from its centre)"
+        )
+
+
 @dataclass(frozen=True, kw_only=True)
 class VolumeGrid:
     """Reconstruction grid: ``shape`` (ny, nx) or (nz, ny, nx), ``voxel_size`` per axis in the same order."""
@@ -137,6 +146,16 @@ class _Divergent(_Base):
     def __post_init__(self) -> None:
         super().__post_init__()
         _check_distances(self.source_origin, self.origin_detector)
+        ny, nx = self.volume.shape[-2:]
+        vy, vx = self.volume.voxel_size[-2:]
+        inner = 0.5 * min(ny * vy, nx * vx)
+        if self.source_origin <= inner:
+            # the source would sit inside the object at every angle: almost always a unit mix-up
+            raise ValueError(
+                f"the source (source_origin {self.source_origin:g}) lies inside the volume grid "
+                f"(in-plane half width {inner:g}); check that the distances and voxel_size use "
+                "the same unit"
+            )
 
     @property
     def magnification(self) -> float:
@@ -157,6 +176,7 @@ class _Flat2D(_Base):
         object.__setattr__(self, "det_count", int(self.det_count))
         _positive("detector spacing", self.det_spacing)
         object.__setattr__(self, "det_spacing", float(self.det_spacing))
+        _check_axis_on_detector(self.center_offset, self.det_count)
 
     @property
     def sinogram_shape(self) -> tuple[int, int]:
@@ -217,6 +237,7 @@ class _Flat3D(_Base):
         for s in self.det_spacing:
             _positive("detector spacing", s)
         object.__setattr__(self, "det_spacing", tuple(float(s) for s in self.det_spacing))
+        _check_axis_on_detector(self.center_offset, self.det_cols)
 
     @property
     def data_shape(self) -> tuple[int, int, int]:

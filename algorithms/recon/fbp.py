@@ -13,7 +13,10 @@ All geometries share one recipe (Kak & Slaney ch. 3; Feldkamp, Davis & Kress 198
   least pi + the full fan angle), pi / range for parallel beam over more than pi.
 
 The ramp h is the band-limited Ram-Lak kernel built in the spatial domain (no DC error), applied by
-zero-padded FFT and multiplied by an optional window (shepp-logan, cosine, hamming, hann). The
+zero-padded FFT and multiplied by an optional window (shepp-logan, cosine, hamming, hann). When a
+voxel is wider (or, in 3D, taller) than a detector pixel at the rotation axis, the filtered data
+are also averaged over the voxel's footprint (a box: sinc in frequency) so that detail and noise
+finer than the grid do not alias into it. The
 backprojection is pixel-driven (linear interpolation on the detector; ``_backproject``), independent
 of the projector used by the iterative methods. A disk of attenuation 1 reconstructs to 1 (tests/recon/test_fbp.py).
 """
@@ -35,11 +38,17 @@ FilterName = Literal["ram-lak", "shepp-logan", "cosine", "hamming", "hann"]
 FILTERS: tuple[str, ...] = ("ram-lak", "shepp-logan", "cosine", "hamming", "hann")
 
 
-def ramp_filter(n_det: int, spacing: float, filter: str = "ram-lak") -> torch.Tensor:
+def ramp_filter(
+    n_det: int, spacing: float, filter: str = "ram-lak", footprint: float = 1.0
+) -> torch.Tensor:
     """Frequency response (float64, length n_pad) of the windowed ramp for ``n_det`` bins.
 
     n_pad is the next power of two >= 2 n_det (so the circular convolution never wraps). The
     response already carries the 1/spacing of the continuous convolution integral.
+    ``footprint`` > 1: a voxel spans that many detector bins (at the rotation axis), so the
+    filtered data are also averaged over that width (a box, response sinc(f * footprint)) before
+    the backprojection samples them at voxel centres: frequencies the voxel grid cannot hold would
+    otherwise alias into it as noise and moire.
     """
     if filter not in FILTERS:
         raise ValueError(f"unknown filter {filter!r}; choose one of {', '.join(FILTERS)}")
@@ -60,13 +69,17 @@ def ramp_filter(n_det: int, spacing: float, filter: str = "ram-lak") -> torch.Te
         response *= 0.54 + 0.46 * np.cos(omega)
     elif filter == "hann":
         response *= 0.5 + 0.5 * np.cos(omega)
+    if footprint > 1.001:  # (not for round-off around 1: the default grid)
+        response *= np.sinc(np.fft.fftfreq(n_pad) * footprint)
     return torch.as_tensor(response / spacing, dtype=torch.float64)
 
 
-def _filter_rows(data: torch.Tensor, spacing: float, filter: str) -> torch.Tensor:
+def _filter_rows(
+    data: torch.Tensor, spacing: float, filter: str, footprint: float = 1.0
+) -> torch.Tensor:
     """Ramp-filter along the last axis (zero-padded, frequency domain)."""
     n_det = data.shape[-1]
-    response = ramp_filter(n_det, spacing, filter)
+    response = ramp_filter(n_det, spacing, filter, footprint)
     n_pad = response.shape[0]
     half = response[: n_pad // 2 + 1]
     if data.device.type == "cpu":  # scipy's pocketfft is far faster than torch's on the CPU here
@@ -86,7 +99,9 @@ def angle_weights(angles: np.ndarray) -> np.ndarray:
     order = np.argsort(angles)
     sorted_angles = angles[order]
     gaps = np.diff(sorted_angles)
-    mean_gap = float(np.median(gaps)) if gaps.size else np.pi
+    if not np.any(gaps > 0):  # every view at the same angle: share one half turn equally
+        return np.full(n, np.pi / n)
+    mean_gap = float(np.median(gaps[gaps > 0]))
     left = np.concatenate([[mean_gap], gaps])
     right = np.concatenate([gaps, [mean_gap]])
     weights = np.empty(n)
@@ -195,10 +210,14 @@ def _fbp_parallel(
     col_spacing = (
         geometry.det_spacing if isinstance(geometry, Parallel2D) else geometry.det_spacing[1]
     )
-    # parallel rays repeat every pi: weight a longer scan down to one coverage
-    redundancy = math.pi / scan_range if scan_range > math.pi * 1.01 else 1.0
+    # parallel rays repeat every pi: weight a longer scan down to one coverage, and a limited
+    # arc up to the weight of one (as ASTRA does), which keeps the mean attenuation: the low
+    # frequencies are seen from every measured direction but only arc/pi of them are measured
+    redundancy = math.pi / scan_range if abs(scan_range - math.pi) > math.pi * 0.01 else 1.0
     weights = torch.as_tensor(d_theta * redundancy, dtype=torch.float32, device=sino.device)
-    q = _filter_rows(sino, col_spacing, filter)
+    q = _filter_rows(sino, col_spacing, filter, _footprint(geometry, col_spacing))
+    if isinstance(geometry, Parallel3D):
+        q = _average_rows(q, geometry.volume.voxel_size[0] / geometry.det_spacing[0])
     q = q * (weights[:, None] if q.ndim == 2 else weights[:, None, None])
     return backproject(q, _plan(geometry, col_spacing))
 
@@ -260,7 +279,35 @@ def _fbp_divergent(
         redundancy = np.full((angles.size, n_cols), math.pi / scan_range)
     else:  # below pi + fan angle no weighting is exact; Parker's is still the least bad
         redundancy = parker_weights(angles, gamma, scan_range, max_fan)
+        if scan_range < math.pi:  # a limited arc: scaled to one coverage, as in parallel beam
+            redundancy = redundancy * (math.pi / scan_range)
     red = torch.as_tensor(redundancy * d_theta[:, None], dtype=torch.float32, device=dev)
     weighted = weighted * (red if weighted.ndim == 2 else red[:, None, :])
-    q = _filter_rows(weighted, col_spacing / mag, filter)
+    q = _filter_rows(weighted, col_spacing / mag, filter, _footprint(geometry, col_spacing / mag))
+    if isinstance(geometry, Cone3D):
+        q = _average_rows(q, geometry.volume.voxel_size[0] * mag / geometry.det_spacing[0])
     return backproject(q, _plan(geometry, col_spacing))
+
+
+def _average_rows(q: torch.Tensor, footprint: float) -> torch.Tensor:
+    """3D data (angles, rows, cols): average over ``footprint`` detector rows (a box, applied as
+    sinc(f * footprint) on the zero-padded row axis) when a voxel is taller than a row, for the
+    same reason as the in-plane footprint of ``ramp_filter``."""
+    if footprint <= 1.001:
+        return q
+    n_rows = q.shape[-2]
+    n_pad = max(16, 1 << int(math.ceil(math.log2(2 * n_rows))))
+    response = np.sinc(np.fft.rfftfreq(n_pad) * footprint)
+    if q.device.type == "cpu":
+        spectrum = scipy.fft.rfft(q.numpy(), n=n_pad, axis=-2)
+        out = scipy.fft.irfft(spectrum * response[:, None], n=n_pad, axis=-2)[..., :n_rows, :]
+        return torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32))
+    resp = torch.as_tensor(response, dtype=torch.float32, device=q.device)[:, None]
+    spectrum_t = torch.fft.rfft(q, n=n_pad, dim=-2)
+    return torch.fft.irfft(spectrum_t * resp, n=n_pad, dim=-2)[..., :n_rows, :]
+
+
+def _footprint(geometry: Geometry, spacing_at_axis: float) -> float:
+    """Detector bins (at the rotation axis) an in-plane voxel spans: > 1 for coarse grids."""
+    voxel = float(min(geometry.volume.voxel_size[-2:]))
+    return voxel / spacing_at_axis

@@ -172,3 +172,35 @@ def test_slice_geometry_of_parallel3d() -> None:
     assert isinstance(geometry, Parallel3D)
     sl = geometry.slice_geometry()
     assert sl.volume.shape == (64, 64) and sl.det_count == 64 and sl.center_offset == 0.5
+
+
+def test_nonsense_geometries_are_refused_with_the_reason() -> None:
+    grid = VolumeGrid(shape=(128, 128), voxel_size=(1.0, 1.0))
+    # a source inside the object (half width 64): typically mm distances with cm voxels
+    with pytest.raises(ValueError, match="lies inside the volume grid"):
+        Fan2D(angles=(0.0,), det_count=128, source_origin=50.0, origin_detector=50.0, volume=grid)
+    cube = VolumeGrid(shape=(8, 32, 32), voxel_size=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="lies inside the volume grid"):
+        Cone3D(
+            angles=(0.0,),
+            det_rows=8,
+            det_cols=32,
+            source_origin=10.0,
+            origin_detector=10.0,
+            volume=cube,
+        )
+    Fan2D(angles=(0.0,), det_count=128, source_origin=80.0, origin_detector=50.0, volume=grid)
+    # the rotation axis must project onto the detector
+    with pytest.raises(ValueError, match="outside the 128-pixel detector"):
+        Parallel2D(angles=(0.0,), det_count=128, center_offset=100.0, volume=grid)
+    Parallel2D(angles=(0.0,), det_count=128, center_offset=-60.0, volume=grid)  # offset detector
+    with pytest.raises(ValueError, match="outside"):
+        geometry_from_json(
+            {
+                "version": 1,
+                "type": "parallel2d",
+                "angles_deg": [0.0, 90.0],
+                "detector": {"count": 16, "spacing": 1.0},
+                "center_offset": 9,
+            }
+        )

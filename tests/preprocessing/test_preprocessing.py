@@ -162,8 +162,8 @@ def test_center_estimation_rejects_what_it_cannot_do() -> None:
     fan = Fan2D(
         angles=tuple(np.linspace(0, 0.8 * np.pi, 20)),
         det_count=8,
-        source_origin=10,
-        origin_detector=5,
+        source_origin=100,
+        origin_detector=50,
         volume=GRID,
     )
     with pytest.raises(ValueError, match="half turn"):

@@ -157,3 +157,105 @@ def test_fbp_circle_masks_outside_the_field_of_view():
         r = np.hypot(xx, yy)
         assert np.all(masked[r > radius + 1e-6] == 0) and np.abs(plain[r > radius + 1]).max() > 0
         assert np.array_equal(masked[r < radius - 1e-6], plain[r < radius - 1e-6])
+
+
+ELLIPSES = [
+    Ellipse((6.0, -4.0), (40.0, 26.0), 20.0, 1.0),
+    Ellipse((-10.0, 8.0), (10.0, 16.0), -10.0, 0.5),
+    Ellipse((16.0, 14.0), (6.0, 6.0), 0.0, -0.6),
+]
+
+
+def _coarse_grid_fbp(geometry, binned, rng) -> tuple[float, float]:
+    from algorithms.metrics import psnr
+    from algorithms.phantoms.analytic import rasterize
+
+    clean = line_integrals(ELLIPSES, *ray_bundle(geometry))
+    noise = rng.standard_normal(clean.shape)
+    noisy = clean + 0.02 * np.linalg.norm(clean) / np.linalg.norm(noise) * noise
+    factor = clean.shape[-1] // binned.data_shape[-1]
+    pooled = noisy.reshape(*noisy.shape[:-1], -1, factor).mean(axis=-1)
+    truth = rasterize(ELLIPSES, geometry.volume, supersample=4)
+    fine = fbp(geometry, noisy.astype(np.float32)).numpy()
+    coarse = fbp(binned, pooled.astype(np.float32)).numpy()
+    return psnr(truth, fine), psnr(truth, coarse)
+
+
+@pytest.mark.parametrize("kind", ["parallel2d", "fan2d"])
+def test_fbp_on_a_grid_coarser_than_the_detector_does_not_alias(kind, rng) -> None:
+    """Voxels 4 detector pixels wide, noise 0.02: FBP of all pixels is as good as FBP of the
+    same data binned to the voxel pitch (before the voxel-footprint average it was 5-10 dB worse:
+    noise finer than the grid aliased into it)."""
+    grid = VolumeGrid(shape=(48, 48), voxel_size=(2.0, 2.0))
+    angles = _angles(120, 180.0 if kind == "parallel2d" else 360.0)
+    if kind == "parallel2d":
+        geometry = Parallel2D(angles=angles, det_count=256, det_spacing=0.5, volume=grid)
+    else:
+        geometry = Fan2D(
+            angles=angles,
+            det_count=256,
+            det_spacing=0.75,
+            source_origin=300.0,
+            origin_detector=150.0,
+            volume=grid,
+        )
+    binned = (
+        Parallel2D(angles=angles, det_count=64, det_spacing=2.0, volume=grid)
+        if kind == "parallel2d"
+        else Fan2D(
+            angles=angles,
+            det_count=64,
+            det_spacing=3.0,
+            source_origin=300.0,
+            origin_detector=150.0,
+            volume=grid,
+        )
+    )
+    fine, coarse = _coarse_grid_fbp(geometry, binned, rng)
+    assert fine >= coarse - 0.5, (fine, coarse)
+
+
+def test_fbp_parallel3d_with_slices_taller_than_rows_does_not_alias(rng) -> None:
+    from algorithms.metrics import psnr
+    from algorithms.phantoms.analytic import rasterize
+
+    grid = VolumeGrid(shape=(12, 24, 24), voxel_size=(2.0, 2.0, 2.0))
+    angles = _angles(60, 180.0)
+    fine = Parallel3D(angles=angles, det_rows=48, det_cols=24, det_spacing=(0.5, 2.0), volume=grid)
+    binned = Parallel3D(
+        angles=angles, det_rows=12, det_cols=24, det_spacing=(2.0, 2.0), volume=grid
+    )
+    shapes = [Ellipsoid((2.0, -1.0, 1.0), (14.0, 10.0, 7.0), (20.0, 0.0, 0.0), 1.0)]
+    clean = line_integrals(shapes, *ray_bundle(fine))
+    noise = rng.standard_normal(clean.shape)
+    noisy = clean + 0.02 * np.linalg.norm(clean) / np.linalg.norm(noise) * noise
+    pooled = noisy.reshape(60, 12, 4, 24).mean(axis=2)
+    truth = rasterize(shapes, grid, supersample=2)
+    all_rows = psnr(truth, fbp(fine, noisy.astype(np.float32)).numpy())
+    per_slice = psnr(truth, fbp(binned, pooled.astype(np.float32)).numpy())
+    assert all_rows >= per_slice - 0.5, (all_rows, per_slice)
+
+
+def test_fbp_over_a_limited_arc_keeps_the_attenuation_scale() -> None:
+    """+-45 degrees: the views are weighted to one half turn (as ASTRA), so the image keeps most of
+    the truth's scale (least-squares factor 0.79 here; with plain angle steps 0.40)."""
+    from algorithms.phantoms.analytic import rasterize
+
+    grid = VolumeGrid(shape=(64, 64), voxel_size=(1.0, 1.0))
+    angles = tuple(np.deg2rad(np.arange(-45.0, 46.0, 1.5)))
+    geometry = Parallel2D(angles=angles, det_count=96, volume=grid)
+    shapes = [
+        Ellipse(e.center, tuple(a / 2 for a in e.axes), e.angle_deg, e.value) for e in ELLIPSES
+    ]
+    data = line_integrals(shapes, *ray_bundle(geometry)).astype(np.float32)
+    truth = rasterize(shapes, grid, supersample=4)
+    image = fbp(geometry, data).numpy()
+    scale = float((image * truth).sum() / (truth * truth).sum())
+    assert 0.7 < scale < 1.15
+
+
+def test_fbp_of_views_all_at_one_angle_is_not_zero() -> None:
+    grid = VolumeGrid(shape=(32, 32), voxel_size=(1.0, 1.0))
+    geometry = Parallel2D(angles=(0.3,) * 6, det_count=48, volume=grid)
+    data = line_integrals([Ellipse((0.0, 0.0), (8.0, 8.0))], *ray_bundle(geometry))
+    assert float(np.abs(fbp(geometry, data.astype(np.float32)).numpy()).max()) > 0
