@@ -108,9 +108,20 @@ def test_center_offset_in_parallel3d(rng) -> None:
     assert abs(estimate_center_offset(p, truth.with_center_offset(0.0)) + 2.4) <= 0.5
 
 
-@pytest.mark.parametrize("offset", [-3.3, 1.7, 6.25])
-def test_fan_center_offset_from_conjugate_rays(offset, rng) -> None:
-    angles = tuple(math.radians(3.0 * k) for k in range(120))
+@pytest.mark.parametrize(
+    "offset,stop_deg,count,tolerance",
+    [
+        (-3.3, 360.0, 120, 0.5),
+        (1.7, 360.0, 120, 0.5),
+        (6.25, 360.0, 120, 0.5),
+        # short scans, 180 degrees plus the fan angle (about 30 degrees) and a little more: only
+        # the rays whose conjugates fall inside the arc are compared
+        (-3.3, 230.0, 115, 0.1),
+        (2.6, 200.0, 115, 0.1),
+    ],
+)
+def test_fan_center_offset_from_conjugate_rays(offset, stop_deg, count, tolerance, rng) -> None:
+    angles = tuple(math.radians(stop_deg * k / count) for k in range(count))
     truth = Fan2D(
         angles=angles,
         det_count=100,
@@ -120,24 +131,8 @@ def test_fan_center_offset_from_conjugate_rays(offset, rng) -> None:
         volume=GRID,
     )
     sino = _noisy_sinogram(truth, rng)
-    assert abs(estimate_center_offset(sino, truth.with_center_offset(0.0)) - offset) <= 0.5
-
-
-@pytest.mark.parametrize("offset,stop_deg", [(-3.3, 230.0), (2.6, 200.0)])
-def test_fan_short_scan_center_offset_from_conjugate_rays(offset, stop_deg, rng) -> None:
-    # 180 degrees plus the fan angle (about 30 degrees here) and a little more: only the rays
-    # whose conjugates fall inside the arc are compared
-    angles = tuple(math.radians(stop_deg * k / 115) for k in range(115))
-    truth = Fan2D(
-        angles=angles,
-        det_count=100,
-        source_origin=100.0,
-        origin_detector=50.0,
-        center_offset=offset,
-        volume=GRID,
-    )
-    sino = _noisy_sinogram(truth, rng)
-    assert abs(estimate_center_offset(sino, truth.with_center_offset(0.0)) - offset) <= 0.1
+    estimate = estimate_center_offset(sino, truth.with_center_offset(0.0))
+    assert abs(estimate - offset) <= tolerance
 
 
 def test_cone_center_offset_from_the_central_row(rng) -> None:

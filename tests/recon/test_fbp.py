@@ -188,29 +188,20 @@ def test_fbp_on_a_grid_coarser_than_the_detector_does_not_alias(kind, rng) -> No
     noise finer than the grid aliased into it)."""
     grid = VolumeGrid(shape=(48, 48), voxel_size=(2.0, 2.0))
     angles = _angles(120, 180.0 if kind == "parallel2d" else 360.0)
-    if kind == "parallel2d":
-        geometry = Parallel2D(angles=angles, det_count=256, det_spacing=0.5, volume=grid)
-    else:
-        geometry = Fan2D(
+
+    def detector(count: int, spacing: float) -> Parallel2D | Fan2D:
+        if kind == "parallel2d":
+            return Parallel2D(angles=angles, det_count=count, det_spacing=spacing, volume=grid)
+        return Fan2D(
             angles=angles,
-            det_count=256,
-            det_spacing=0.75,
+            det_count=count,
+            det_spacing=spacing * 1.5,  # magnification 1.5: the same pitch at the axis
             source_origin=300.0,
             origin_detector=150.0,
             volume=grid,
         )
-    binned = (
-        Parallel2D(angles=angles, det_count=64, det_spacing=2.0, volume=grid)
-        if kind == "parallel2d"
-        else Fan2D(
-            angles=angles,
-            det_count=64,
-            det_spacing=3.0,
-            source_origin=300.0,
-            origin_detector=150.0,
-            volume=grid,
-        )
-    )
+
+    geometry, binned = detector(256, 0.5), detector(64, 2.0)
     fine, coarse = _coarse_grid_fbp(geometry, binned, rng)
     assert fine >= coarse - 0.5, (fine, coarse)
 
