@@ -91,6 +91,7 @@ async def finalize_dataset(
             geometry,
             max_elements=settings.max_array_elements,
             max_dimension=settings.max_dimension,
+            reference_roots=list(settings.allowed_roots) if registered else None,
         )
         if sha256 is None:
             sha256 = await run_in_threadpool(sha256_file, path)

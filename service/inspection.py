@@ -53,8 +53,9 @@ def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -
         raise InvalidDataset(f"data shape {list(shape)} is empty")
 
 
-def _check_finite(data: Any) -> None:
-    """Every value finite, read in blocks of whole projections into one reused buffer.
+def _check_finite(data: Any, frames: Any = None) -> None:
+    """Every value finite, read in blocks of whole projections into one reused buffer; only the
+    ``frames`` a reader uses when given (NXtomo: not the invalid or alignment frames).
 
     A float64 sum is NaN or Inf exactly when a value is (float32 values cannot overflow it),
     so the common case costs one pass without a boolean temporary.
@@ -65,21 +66,42 @@ def _check_finite(data: Any) -> None:
         raise InvalidDataset("data is a scalar, expected (angles, rows, cols)")
     if np.dtype(data.dtype).kind != "f" or data.shape[0] == 0:
         return
+    index = np.arange(data.shape[0]) if frames is None else np.asarray(frames, dtype=np.int64)
     frame = max(1, int(np.prod(data.shape[1:])))
     step = max(1, FINITE_CHUNK_ELEMENTS // frame)
-    buffer = np.empty((min(step, data.shape[0]), *data.shape[1:]), dtype=data.dtype)
-    for lo in range(0, data.shape[0], step):
-        hi = min(lo + step, data.shape[0])
-        block = buffer[: hi - lo]
-        if hasattr(data, "read_direct"):
-            data.read_direct(block, np.s_[lo:hi])
-        else:
-            block[...] = data[lo:hi]
+    for start in range(0, len(index), step):
+        chunk = index[start : start + step]
+        lo, hi = int(chunk[0]), int(chunk[-1]) + 1
+        contiguous = hi - lo == len(chunk)
+        block = np.asarray(data[lo:hi] if contiguous else data[chunk])
         if not np.isfinite(block.sum(dtype=np.float64)):
             bad = np.argwhere(~np.isfinite(block))[0]
-            raise InvalidDataset(
-                f"data contains NaN or Inf (first at index {[lo + int(bad[0]), *map(int, bad[1:])]})"
-            )
+            where = [int(chunk[int(bad[0])]), *map(int, bad[1:])]
+            raise InvalidDataset(f"data contains NaN or Inf (first at index {where})")
+
+
+def check_references(path: Path, roots: list[Path] | None) -> None:
+    """HDF5 external links, virtual datasets and external storage name other files: refused in
+    uploads (``roots`` None: a client must not make the server read its files), and allowed in
+    registrations only when every target lies under an allowed root (403 otherwise)."""
+    from algorithms.io.h5refs import references_outside
+
+    try:
+        outside = references_outside(path, roots or [])
+    except (OSError, KeyError, RuntimeError) as exc:
+        raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
+    if not outside:
+        return
+    ref = outside[0]
+    if roots is None:
+        raise InvalidDataset(
+            f"{ref.where} is an HDF5 {ref.kind} to another file ({ref.target.name}); an upload "
+            "must hold its own data (register the files from a shared path instead)"
+        )
+    raise InvalidDataset(
+        f"{ref.where} is an HDF5 {ref.kind} to {ref.target}, outside the allowed roots",
+        status=403,
+    )
 
 
 def inspect_file(
@@ -88,15 +110,20 @@ def inspect_file(
     *,
     max_elements: int = 2 * 1024**3,
     max_dimension: int = 65_536,
+    reference_roots: list[Path] | None = None,
 ) -> dict[str, Any]:
     """Validate ``path`` and describe it: ``format``, ``shape``, ``dtype``, ``geometry``, ``kind``.
 
     The service's own checks run first (magic bytes, dimension limits, every value finite: the
     reader only samples three projections), then the data team's ``inspect_dataset`` (formats,
-    NXtomo keys, geometry against the shape). Raises InvalidDataset (422, or 415 for a file that
-    is neither HDF5 nor .npy).
+    NXtomo keys, geometry against the shape). HDF5 references to other files are checked
+    before anything is read (``check_references``: ``reference_roots`` None for uploads, the
+    allowed roots for registrations). Raises InvalidDataset (422, 403, or 415 for a file that is
+    neither HDF5 nor .npy).
     """
     fmt = sniff_format(path)
+    if fmt == "hdf5":
+        check_references(path, reference_roots)
     sides = (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json"))
     if fmt == "npy" and geometry is None and not any(side.exists() for side in sides):
         # an upload has no side file (a registered file may): the geometry comes with the request
@@ -154,7 +181,7 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
         fh = h5py.File(path, "r")
     except OSError as exc:
         raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
-    from algorithms.io.datasets import DatasetError, projection_dataset
+    from algorithms.io.datasets import DatasetError, frames_read, projection_dataset
 
     with fh:
         try:
@@ -162,7 +189,7 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
             _check_dims(dset.shape, max_elements, max_dimension)
             if dset.dtype.kind not in "fiu":
                 raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
-            _check_finite(dset)
+            _check_finite(dset, frames_read(fh))
         except DatasetError as exc:
             raise InvalidDataset(str(exc)) from exc
         except (OSError, KeyError, RuntimeError) as exc:

@@ -18,7 +18,7 @@ from workers.jobs import JobOutcome, error_record
 from workers.registry import find
 from workers.settings import Settings
 from workers.storage import Storage
-from workers.store import FINAL_STATES, JobRow, Store
+from workers.store import FINAL_STATES, DatasetRow, JobRow, Store
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,32 @@ def _resolver(store: Store, storage: Storage):  # noqa: ANN202 - returns Callabl
     return resolve
 
 
+def _check_dataset_file(dataset: DatasetRow, settings: Settings) -> None:
+    """The file is still the one validated: same size, and (HDF5) no reference to files outside
+    what it may read. A registered file stays under its owner's control after registration."""
+    path = Path(dataset.path)
+    try:
+        size = path.stat().st_size
+    except OSError:
+        raise ValueError(f"the dataset file {path.name} does not exist any more") from None
+    if size != dataset.size:
+        raise ValueError(
+            f"the dataset file {path.name} changed since it was "
+            f"{'registered' if dataset.registered else 'uploaded'} ({dataset.size} bytes then, "
+            f"{size} now); register or upload it again"
+        )
+    if dataset.format != "npy":
+        from algorithms.io.h5refs import references_outside
+
+        roots = list(settings.allowed_roots) if dataset.registered else []
+        outside = references_outside(path, roots)
+        if outside:
+            ref = outside[0]
+            raise ValueError(
+                f"{ref.where} is an HDF5 {ref.kind} to a file outside the allowed roots"
+            )
+
+
 def run_job(job_id: str, settings: Settings) -> JobOutcome:
     """Execute one delivery of job ``job_id``; safe to call any number of times for one job."""
     from workers.pipelines.context import JobCancelled, JobContext
@@ -162,6 +188,8 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         dataset = store.get_dataset(row.dataset_id) if row.dataset_id else None
         if row.dataset_id and dataset is None:
             raise ValueError(f"dataset {row.dataset_id} no longer exists")
+        if dataset is not None:
+            _check_dataset_file(dataset, settings)
         # A previous, killed attempt may have left temporary files: start clean.
         shutil.rmtree(outdir, ignore_errors=True)
         ctx = JobContext(

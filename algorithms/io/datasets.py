@@ -194,6 +194,9 @@ def _find_nxtomo_entry(f: h5py.File) -> h5py.Group | None:
         if isinstance(definition, h5py.Dataset):
             raw = definition[()]
             text = raw.decode() if isinstance(raw, bytes) else str(raw)
+        elif "definition" in obj.attrs:  # some writers put it in an attribute
+            raw = obj.attrs["definition"]
+            text = raw.decode() if isinstance(raw, bytes) else str(raw)
         nx_class = obj.attrs.get("NX_class", b"")
         nx_class = nx_class.decode() if isinstance(nx_class, bytes) else str(nx_class)
         if text.strip() == "NXtomo" or nx_class == "NXtomo":
@@ -225,6 +228,18 @@ def projection_dataset(f: h5py.File) -> h5py.Dataset:
     if entry is None:
         raise DatasetError("no projection data: expected /exchange/data or an NXtomo entry")
     return _nx_get(entry, "data", None)
+
+
+def frames_read(f: h5py.File) -> np.ndarray | None:
+    """Indices of the frames of ``projection_dataset(f)`` a reader uses (NXtomo: image_key 0, 1
+    and 2; invalid and alignment frames are never read), or None when every frame is."""
+    if "exchange/data" in f:
+        return None
+    entry = _find_nxtomo_entry(f)
+    if entry is None:
+        return None
+    keys = np.asarray(_nx_get(entry, "image_key", None)[()]).astype(np.int64).ravel()
+    return np.nonzero(np.isin(keys, (0, 1, 2)))[0]
 
 
 def _open_source(path: Path, nxtomo_paths: dict[str, str] | None = None) -> _Source:
@@ -281,6 +296,38 @@ def _fit_npy_layout(src: _Source, spec: GeometrySpec) -> _Source:
     return replace(src, data=src.data[:, :, None, :])
 
 
+def _check_energies(f: h5py.File, energies: np.ndarray, data_shape: tuple[int, ...]) -> None:
+    """Spectral bins: /exchange/energy_kev one positive value per bin of 4D data, and the
+    optional /exchange/energy_edges_kev bins + 1 increasing values around the centres."""
+    if len(data_shape) != 4:
+        raise DatasetError(
+            f"/exchange/energy_kev is given but /exchange/data has shape {data_shape}; "
+            "spectral data are (bins, angles, rows, cols)"
+        )
+    if energies.size != data_shape[0]:
+        raise DatasetError(
+            f"/exchange/energy_kev has {energies.size} values but /exchange/data has "
+            f"{data_shape[0]} bins"
+        )
+    if not np.all(np.isfinite(energies)) or np.any(energies <= 0):
+        raise DatasetError("/exchange/energy_kev must hold positive finite energies (keV)")
+    if "exchange/energy_edges_kev" not in f:
+        return
+    edges = _read_numbers(f["exchange/energy_edges_kev"], "/exchange/energy_edges_kev", "keV")
+    if edges.size != energies.size + 1:
+        raise DatasetError(
+            f"/exchange/energy_edges_kev has {edges.size} values; {energies.size} bins need "
+            f"{energies.size + 1}"
+        )
+    if not np.all(np.isfinite(edges)) or np.any(np.diff(edges) <= 0):
+        raise DatasetError("/exchange/energy_edges_kev must be finite and increasing")
+    if np.any(energies < edges[:-1]) or np.any(energies > edges[1:]):
+        raise DatasetError(
+            "/exchange/energy_kev must lie inside its bins (energy_edges_kev[k] <= energy_kev[k] "
+            "<= energy_edges_kev[k + 1])"
+        )
+
+
 def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _Source:
     data = f["exchange/data"]
     if not isinstance(data, h5py.Dataset):
@@ -292,6 +339,7 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _So
     energies = None
     if "exchange/energy_kev" in f:
         energies = _read_numbers(f["exchange/energy_kev"], "/exchange/energy_kev", "keV")
+        _check_energies(f, energies, data.shape)
     white = f.get("exchange/data_white")
     dark = f.get("exchange/data_dark")
     if (white is None) != (dark is None):
@@ -304,6 +352,15 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _So
             shape = getattr(ref, "shape", "a group")
             raise DatasetError(
                 f"/exchange/{name} has shape {shape}; expected frames shaped like /exchange/data's"
+            )
+        if ref is not None and (
+            ref.shape[-2:] != data.shape[-2:]
+            or (data.ndim == 4 and ref.ndim == 4 and ref.shape[0] != data.shape[0])
+        ):
+            raise DatasetError(
+                f"/exchange/{name} has shape {ref.shape}, which does not match /exchange/data "
+                f"{data.shape}: its frames must be (rows, cols) = {data.shape[-2:]}"
+                + (f" with {data.shape[0]} bins" if data.ndim == 4 else "")
             )
     return _Source(
         "spectral" if (energies is not None or data.ndim == 4) else "dxchange",

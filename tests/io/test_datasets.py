@@ -411,3 +411,49 @@ def test_size_bound_message_uses_a_readable_unit(tmp_path: Path, rng: np.random.
         load_dataset(tmp_path / "a.h5", max_bytes=512)
     with pytest.raises(DatasetError, match=r"3\.07 kB, the bound is 2\.05 kB"):
         inspect_dataset(tmp_path / "a.h5", max_bytes=2048)
+
+
+@pytest.mark.parametrize(
+    ("energies", "edges", "needle"),
+    [
+        ([40.0, 60.0], None, "has 2 values but /exchange/data has 3 bins"),
+        ([40.0, np.nan, 80.0], None, "positive finite"),
+        ([40.0, -60.0, 80.0], None, "positive finite"),
+        ([40.0, 60.0, 80.0], [30.0, 50.0, 70.0], "3 bins need 4"),
+        ([40.0, 60.0, 80.0], [90.0, 70.0, 50.0, 30.0], "increasing"),
+        ([40.0, 60.0, 80.0], [30.0, 45.0, 50.0, 90.0], "inside its bins"),
+    ],
+)
+def test_spectral_bins_are_checked_when_the_file_is_opened(
+    tmp_path: Path, rng: np.random.Generator, energies, edges, needle
+) -> None:
+    """Wrong energies are refused by inspection (the upload check) as by load: before, a NaN
+    energy reached calibration.json and short edges were silently replaced."""
+    data = rng.random((3, 12, 1, 16)).astype(np.float32)
+    path = write_data_exchange(
+        tmp_path / "s.h5", data, THETA, energies_kev=energies, energy_edges_kev=edges
+    )
+    for read in (inspect_dataset, load_dataset):
+        with pytest.raises(DatasetError, match=needle):
+            read(path)
+
+
+def test_energies_with_projection_data_and_mismatched_flats_are_refused(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    path = tmp_path / "e.h5"
+    write_data_exchange(path, _sino(rng), THETA)
+    with h5py.File(path, "a") as f:
+        f["exchange/energy_kev"] = [40.0, 60.0]
+    with pytest.raises(DatasetError, match="spectral data are"):
+        inspect_dataset(path)
+    counts = np.full((len(THETA), 8, 16), 500.0, np.float32)
+    write_data_exchange(
+        tmp_path / "r.h5",
+        counts,
+        THETA,
+        white=np.full((3, 4, 16), 1000.0, np.float32),
+        dark=np.full((2, 8, 16), 10.0, np.float32),
+    )
+    with pytest.raises(DatasetError, match="/exchange/data_white has shape"):
+        inspect_dataset(tmp_path / "r.h5")

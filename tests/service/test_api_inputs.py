@@ -309,7 +309,9 @@ def test_registration_outside_the_roots_is_403_whether_or_not_it_exists(
     assert_problem(client.post("/v1/datasets", json={"path": str(missing_inside)}), 404)
 
 
-@pytest.mark.parametrize("layout", ["subentry_definition", "nx_class_nxtomo"])
+@pytest.mark.parametrize(
+    "layout", ["subentry_definition", "nx_class_nxtomo", "definition_attribute", "nan_ignored"]
+)
 def test_nxtomo_entries_the_reader_accepts_upload(
     client: TestClient, tmp_path: Path, layout: str
 ) -> None:
@@ -322,14 +324,21 @@ def test_nxtomo_entries_the_reader_accepts_upload(
         entry = fh.create_group("entry")
         entry.attrs["NX_class"] = "NXentry"
         tomo = entry.create_group("tomo")
+        keys = [2, 1] + [0] * 8
+        angles = [0.0, 0.0, *(np.arange(8) * 22.5)]
         if layout == "subentry_definition":
             tomo.attrs["NX_class"] = "NXsubentry"
             tomo["definition"] = "NXtomo"
+        elif layout == "definition_attribute":
+            tomo.attrs["definition"] = "NXtomo"
         else:
             tomo.attrs["NX_class"] = "NXtomo"
+        if layout == "nan_ignored":  # invalid (3) and alignment (-1) frames are never read
+            frames = np.concatenate([frames, np.full((2, 1, 16), np.nan, np.float32)])
+            keys, angles = [*keys, 3, -1], [*angles, np.nan, 0.0]
         tomo["data/data"] = frames
-        tomo["sample/rotation_angle"] = np.concatenate([[0.0, 0.0], np.arange(8) * 22.5])
-        tomo["instrument/detector/image_key"] = np.array([2, 1] + [0] * 8)
+        tomo["sample/rotation_angle"] = np.asarray(angles)
+        tomo["instrument/detector/image_key"] = np.array(keys)
     response = upload(client, path)
     assert response.status_code == 201, response.text
     assert response.json()["shape"] == [8, 16]
@@ -496,3 +505,51 @@ def test_npy_upload_without_geometry_says_where_the_geometry_goes(
     np.save(npy, np.zeros((8, 16), dtype=np.float32))
     assert_problem(upload(client, npy), 422, "the multipart field 'geometry'")
     assert_nothing_stored(client, settings)
+
+
+def _stub_referring_to(path: Path, target: Path, kind: str) -> Path:
+    """A small Data Exchange file whose /exchange/data lives in ``target`` (link or VDS)."""
+    with h5py.File(target, "r") as src:
+        shape, dtype = src["exchange/data"].shape, src["exchange/data"].dtype
+        theta = src["exchange/theta"][()]
+    with h5py.File(path, "w") as fh:
+        fh["exchange/theta"] = theta
+        if kind == "link":
+            fh["exchange/data"] = h5py.ExternalLink(str(target), "/exchange/data")
+        else:
+            layout = h5py.VirtualLayout(shape=shape, dtype=dtype)
+            layout[...] = h5py.VirtualSource(str(target), "exchange/data", shape=shape)
+            fh.create_virtual_dataset("exchange/data", layout)
+    return path
+
+
+@pytest.mark.parametrize("kind", ["link", "vds"])
+def test_hdf5_references_to_other_files_cannot_read_outside_what_a_client_may(
+    client: TestClient, settings: Settings, tmp_path: Path, kind: str
+) -> None:
+    """A 4 KB upload with an external link (or a virtual dataset) to a server file would make
+    the worker reconstruct that file: refused; a registration may refer only inside the roots."""
+    secret = write_dx(tmp_path / "secret.h5")
+    stub = _stub_referring_to(tmp_path / "stub.h5", secret, kind)
+    body = assert_problem(upload(client, stub), 422, "another file")
+    assert "secret.h5" in body["detail"] and str(tmp_path) not in body["detail"]
+    assert_nothing_stored(client, settings)
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    outside = _stub_referring_to(shared / "outside.h5", secret, kind)
+    assert_problem(client.post("/v1/datasets", json={"path": str(outside)}), 403, "allowed roots")
+    inside_target = write_dx(shared / "frames.h5")
+    inside = _stub_referring_to(shared / "inside.h5", inside_target, kind)
+    response = client.post("/v1/datasets", json={"path": str(inside)})
+    assert response.status_code == 201, response.text
+    # repointed after registration: the worker refuses it at job time (by its new target, or
+    # by its changed size, whichever HDF5's allocation gives)
+    _stub_referring_to(inside, secret, kind)
+    job = submit_job(client, response.json()["id"], "fbp")
+    final = wait_state(client, job["id"], ("succeeded", "failed"))
+    if inside.stat().st_size == response.json()["size"]:
+        assert (
+            final["state"] == "failed" and "outside the allowed roots" in final["error"]["message"]
+        )
+    else:
+        assert final["state"] == "failed" and "changed since" in final["error"]["message"]
