@@ -124,6 +124,18 @@ def _submit_input_error(args: argparse.Namespace) -> str | None:
     return None
 
 
+def _npy_side_geometry(file: str | None) -> Path | None:
+    """A .npy file's geometry JSON beside it (X.json, else X.geometry.json), as ``reconstruct``
+    reads it: sent with the upload, since the server never sees the side file."""
+    if not file or not file.endswith(".npy"):
+        return None
+    path = Path(file)
+    for side in (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json")):
+        if side.is_file():
+            return side
+    return None
+
+
 def cmd_submit(args: argparse.Namespace) -> int:
     import httpx
 
@@ -135,7 +147,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
 
     try:
         params = dict(_parse_param(p) for p in args.param or [])
-        geometry = json.loads(Path(args.geometry).read_text()) if args.geometry else None
+        geometry_file = Path(args.geometry) if args.geometry else _npy_side_geometry(args.file)
+        geometry = json.loads(geometry_file.read_text()) if geometry_file else None
     except (ValueError, OSError) as exc:
         return fail(str(exc), EXIT_BAD_INPUT)
     problem = _submit_input_error(args)

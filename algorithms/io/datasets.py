@@ -94,13 +94,14 @@ class _Source:
     data: Any  # h5py.Dataset or np.memmap, layout (…, angles, rows, cols) (+ bins first)
     data_name: str
     angles_deg: np.ndarray | None
-    geometry_in_file: dict[str, Any] | None
+    geometry_in_file: dict[str, Any] | DatasetError | None  # an error: raised only if used
     white: Any = None
     dark: Any = None
     frame_index: np.ndarray | None = None  # NXtomo: frames with image_key 0
     energies_kev: np.ndarray | None = None
     file: h5py.File | None = None
     stored_shape: tuple[int, ...] | None = None  # .npy: the array's own shape, for messages
+    angle_name: str = "angles"  # where angles_deg came from, for messages
 
 
 def _format_bytes(n: int) -> str:
@@ -155,18 +156,26 @@ def _check_finite_angles(angles: np.ndarray, name: str, unit: str) -> None:
         )
 
 
-def _read_geometry_attr(f: h5py.File) -> dict[str, Any] | None:
+def _read_geometry_attr(f: h5py.File) -> dict[str, Any] | DatasetError | None:
+    """The file's /tomoseg/geometry, or the error that makes it unusable: raised only when it
+    is the geometry used (a geometry given with the request overrides a broken one)."""
     if "tomoseg/geometry" not in f:
         return None
-    raw = f["tomoseg/geometry"][()]
+    node = f["tomoseg/geometry"]
+    if not isinstance(node, h5py.Dataset) or node.shape not in ((), (1,)):
+        shape = getattr(node, "shape", "a group")
+        return DatasetError(f"/tomoseg/geometry must be a scalar string dataset, got {shape}")
+    raw = node[()]
+    if isinstance(raw, np.ndarray):  # a one-element array, a common writer habit
+        raw = raw.ravel()[0]
     if isinstance(raw, bytes):
-        raw = raw.decode()
+        raw = raw.decode(errors="replace")
     try:
         parsed = json.loads(str(raw))
     except json.JSONDecodeError as exc:
-        raise DatasetError(f"/tomoseg/geometry is not valid JSON: {exc}") from None
+        return DatasetError(f"/tomoseg/geometry is not valid JSON: {exc}")
     if not isinstance(parsed, dict):
-        raise DatasetError("/tomoseg/geometry must hold a JSON object")
+        return DatasetError("/tomoseg/geometry must hold a JSON object")
     return parsed
 
 
@@ -267,6 +276,9 @@ def _open_source(path: Path, nxtomo_paths: dict[str, str] | None = None) -> _Sou
 
 
 def _open_npy(path: Path) -> _Source:
+    with open(path, "rb") as fh:
+        if fh.read(6) != b"\x93NUMPY":  # np.load would try (and refuse) unpickling it
+            raise DatasetError(f"{path.name} is not a .npy array (no NumPy header)")
     try:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except (ValueError, OSError) as exc:
@@ -328,7 +340,7 @@ def _check_energies(f: h5py.File, energies: np.ndarray, data_shape: tuple[int, .
         )
 
 
-def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _Source:
+def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError | None) -> _Source:
     data = f["exchange/data"]
     if not isinstance(data, h5py.Dataset):
         raise DatasetError("/exchange/data is not a dataset")
@@ -372,13 +384,14 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | None) -> _So
         dark=dark,
         energies_kev=energies,
         file=f,
+        angle_name="/exchange/theta",
     )
 
 
 def _open_nxtomo(
     f: h5py.File,
     entry: h5py.Group | None,
-    geometry_in_file: dict[str, Any] | None,
+    geometry_in_file: dict[str, Any] | DatasetError | None,
     overrides: dict[str, str] | None,
 ) -> _Source:
     root = entry if entry is not None else f["/"]
@@ -412,6 +425,7 @@ def _open_nxtomo(
         dark=("frames", darks) if len(darks) else None,
         frame_index=proj,
         file=f,
+        angle_name=str(angles_ds.name),
     )
 
 
@@ -441,6 +455,23 @@ def _spec_from(geometry: dict[str, Any] | str | GeometrySpec, where: str) -> Geo
         raise DatasetError(f"invalid geometry ({where}): {exc}") from None
 
 
+def _check_file_angles(spec: GeometrySpec, src: _Source) -> None:
+    """A file whose own geometry and angle dataset disagree is inconsistent: say so rather than
+    pick one (a geometry given with the request may override both deliberately)."""
+    if src.angles_deg is None:
+        return
+    geometry_angles = np.asarray(spec.angle_list_deg(), dtype=np.float64)
+    if geometry_angles.size != src.angles_deg.size:
+        return  # the shape check names the count mismatch
+    if np.max(np.abs(geometry_angles - src.angles_deg)) > 1e-3:
+        worst = int(np.argmax(np.abs(geometry_angles - src.angles_deg)))
+        raise DatasetError(
+            f"/tomoseg/geometry's angles_deg and the file's {src.angle_name} disagree (angle "
+            f"{worst}: {geometry_angles[worst]:g} vs {src.angles_deg[worst]:g} degrees); fix the "
+            "file, or give a geometry with the request to override both"
+        )
+
+
 def _default_spec(src: _Source, shape: tuple[int, ...]) -> GeometrySpec:
     if src.angles_deg is None:
         raise DatasetError(
@@ -462,10 +493,18 @@ def _select_spec(
         raise DatasetError(f"{src.data_name} holds no projections: empty angle list")
     if geometry is not None:
         return _spec_from(geometry, "given with the request"), "request"
+    if isinstance(src.geometry_in_file, DatasetError):
+        raise src.geometry_in_file
     if src.geometry_in_file is not None:
-        return _spec_from(src.geometry_in_file, "/tomoseg/geometry in the file"), "file"
+        spec = _spec_from(src.geometry_in_file, "/tomoseg/geometry in the file")
+        _check_file_angles(spec, src)
+        return spec, "file"
     if src.format == "npy":
-        raise DatasetError(f"{src.data_name} needs its geometry JSON beside it (X.json)")
+        stem = Path(src.data_name).stem
+        raise DatasetError(
+            f"{src.data_name} needs its geometry JSON beside it ({stem}.json or "
+            f"{stem}.geometry.json)"
+        )
     return _default_spec(src, shape), "default"
 
 
@@ -473,6 +512,11 @@ def _check_shape(spec: GeometrySpec, shape: tuple[int, ...], src: _Source) -> No
     n_angles, rows, cols = shape[-3:]
     if n_angles == 0:
         raise DatasetError(f"{src.data_name} holds no projections: empty angle list")
+    if src.angles_deg is not None and len(src.angles_deg) != n_angles:
+        raise DatasetError(
+            f"{src.data_name} has {n_angles} projections but {src.angle_name} has "
+            f"{len(src.angles_deg)} angles"
+        )
     expected = spec.data_shape
     got = (n_angles, cols) if len(expected) == 2 else (n_angles, rows, cols)
     if len(expected) == 2 and rows != 1:
@@ -485,10 +529,6 @@ def _check_shape(spec: GeometrySpec, shape: tuple[int, ...], src: _Source) -> No
             f"{src.data_name} shape {stored} disagrees with the {spec.type} geometry, "
             f"which expects (angles, {'rows, cols' if len(expected) == 3 else 'det'}) = {expected}"
         )
-    if src.angles_deg is not None and len(src.angles_deg) != n_angles:
-        raise DatasetError(
-            f"{src.data_name} has {n_angles} projections but {len(src.angles_deg)} angles"
-        )
 
 
 def _shape_and_spec(
@@ -498,10 +538,13 @@ def _shape_and_spec(
     and where it came from; the shape is checked against the geometry."""
     shape = _frames_shape(src)
     if len(shape) not in (3, 4):
-        raise DatasetError(
-            f"{src.data_name} must be (angles, rows, cols) or (bins, angles, rows, cols), "
-            f"got {src.stored_shape or shape}"
-        )
+        layouts = "(angles, rows, cols) or (bins, angles, rows, cols)"
+        if src.format == "npy":
+            layouts = (
+                "(angles, det), (angles, rows, cols), (bins, angles, det) or "
+                "(bins, angles, rows, cols)"
+            )
+        raise DatasetError(f"{src.data_name} must be {layouts}, got {src.stored_shape or shape}")
     spec, source_of_geometry = _select_spec(src, shape, geometry)
     src = _fit_npy_layout(src, spec)
     shape = _frames_shape(src)

@@ -160,7 +160,13 @@ async def tus_patch(
     path = storage.upload_path(upload_id)
     offset_text = request.headers.get("upload-offset", "")
     current = path.stat().st_size
-    if not offset_text.isdigit() or int(offset_text) != current or meta["dataset_id"]:
+    if meta["dataset_id"]:  # the file was moved into its dataset: nothing more to append
+        raise Problem(
+            409,
+            f"the upload is already complete (dataset {meta['dataset_id']})",
+            headers={"Upload-Offset": str(meta["length"])},
+        )
+    if not offset_text.isdigit() or int(offset_text) != current:
         raise Problem(
             409, f"Upload-Offset must be {current}", headers={"Upload-Offset": str(current)}
         )

@@ -232,3 +232,18 @@ def _alive(pid: int) -> bool:
             return fh.read().split()[2] != "Z"
     except FileNotFoundError:
         return False
+
+
+def test_submit_npy_sends_the_geometry_beside_it(server: tuple[str, Path]) -> None:
+    """``reconstruct`` reads X.json beside X.npy; ``submit`` sends it with the upload."""
+    from algorithms.geometry_schema import geometry_to_json
+    from algorithms.io.exchange import write_npy_with_geometry
+    from algorithms.simulate import SimulationRequest, default_geometry, simulate
+
+    base, root = server
+    geometry = default_geometry("parallel2d", size=24, angles=16)
+    sim = simulate("shepp_logan", SimulationRequest(geometry=geometry))
+    npy, _ = write_npy_with_geometry(root / "scan.npy", sim.data, geometry_to_json(geometry))
+    run = tomoseg("submit", str(npy), "--algorithm", "fbp", "--server", base, "--wait")
+    assert run.returncode == 0, run.stderr
+    assert json.loads(run.stdout.strip().splitlines()[-1])["state"] == "succeeded"

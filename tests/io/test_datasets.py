@@ -457,3 +457,31 @@ def test_energies_with_projection_data_and_mismatched_flats_are_refused(
     )
     with pytest.raises(DatasetError, match="/exchange/data_white has shape"):
         inspect_dataset(tmp_path / "r.h5")
+
+
+def test_file_geometry_problems_are_named_and_a_request_geometry_overrides_them(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    sino = _sino(rng)
+    given = geometry_to_json(default_geometry("parallel2d", size=16, angles=len(THETA)))
+    # a broken embedded geometry matters only when it is the one used
+    path = write_data_exchange(tmp_path / "b.h5", sino, THETA)
+    with h5py.File(path, "a") as f:
+        f["tomoseg/geometry"] = "{not json"
+    with pytest.raises(DatasetError, match="not valid JSON"):
+        load_dataset(path)
+    assert load_dataset(path, geometry=given).data.shape == (12, 16)
+    # the file's own geometry contradicting its theta: refused, naming both
+    wrong = dict(given, angles_deg={"start": 0, "stop": 360, "count": len(THETA)})
+    write_data_exchange(tmp_path / "w.h5", sino, THETA, geometry_json=wrong)
+    with pytest.raises(DatasetError, match="angles_deg and the file's /exchange/theta disagree"):
+        inspect_dataset(tmp_path / "w.h5")
+    assert load_dataset(tmp_path / "w.h5", geometry=wrong).geometry.num_angles == 12
+    # a theta of the wrong length is named as such
+    write_data_exchange(tmp_path / "t.h5", sino, THETA[:-2])
+    with pytest.raises(DatasetError, match="12 projections but /exchange/theta has 10 angles"):
+        load_dataset(tmp_path / "t.h5")
+    # a text file called .npy is not "pickled data"
+    (tmp_path / "notes.npy").write_text("angles, det\n")
+    with pytest.raises(DatasetError, match="no NumPy header"):
+        load_dataset(tmp_path / "notes.npy")

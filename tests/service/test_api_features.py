@@ -180,6 +180,8 @@ def test_tus_upload_interrupted_and_resumed(client: TestClient, tmp_path: Path) 
     import hashlib
 
     assert ds["sha256"] == hashlib.sha256(raw).hexdigest() and ds["shape"] == [16, 64]
+    again = client.patch(url, content=b"x", headers=dict(patch, **{"Upload-Offset": str(len(raw))}))
+    assert again.status_code == 409 and "already complete" in again.json()["detail"]
     assert client.post("/v1/uploads", headers={"Upload-Length": "10"}).status_code == 412
 
 
