@@ -298,6 +298,25 @@ class Cone3D(_Divergent, _Flat3D):
 
 
 Geometry = Parallel2D | Fan2D | Parallel3D | Cone3D
+
+
+def rescaled(geometry: Geometry, factor: float, units: str) -> Geometry:
+    """The same acquisition with every length multiplied by ``factor`` and labelled ``units``
+    (e.g. cm -> mm: factor 10); pixel counts and the centre offset (in pixels) are unchanged."""
+    _positive("scale factor", factor)
+    grid = geometry.volume
+    volume = VolumeGrid(shape=grid.shape, voxel_size=tuple(v * factor for v in grid.voxel_size))
+    changes: dict[str, object] = {"volume": volume, "units": units}
+    if isinstance(geometry, _Flat2D):
+        changes["det_spacing"] = geometry.det_spacing * factor
+    else:
+        changes["det_spacing"] = tuple(s * factor for s in geometry.det_spacing)
+    if isinstance(geometry, _Divergent):
+        changes["source_origin"] = geometry.source_origin * factor
+        changes["origin_detector"] = geometry.origin_detector * factor
+    return replace(geometry, **changes)  # type: ignore[arg-type]
+
+
 GEOMETRY_TYPES: dict[str, type] = {
     "parallel2d": Parallel2D,
     "fan2d": Fan2D,

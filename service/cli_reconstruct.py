@@ -292,5 +292,7 @@ def main(args: argparse.Namespace) -> int:
             raise
         return _fail(f"{entry.name} failed: {type(exc).__name__}: {exc}", EXIT_FAILURE)
     progress.close()
+    for note in (summary or {}).get("warnings") or []:  # a result to be wary of: say so
+        print(f"tomoseg reconstruct: warning: {note}", file=sys.stderr)
     print(json.dumps({"outdir": str(args.outdir), **(summary or {})}, default=str))
     return EXIT_OK

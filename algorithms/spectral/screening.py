@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from algorithms.geometry import rescaled
 from algorithms.progress import Callback
 from algorithms.recon.result import ReconResult
 from algorithms.spectral.classify import (
@@ -42,6 +43,12 @@ def reconstruct_scan(
         )
     if not np.all(np.isfinite(data)):
         raise ValueError("spectral sinograms contain NaN or infinite values")
+    # Reconstruct in millimetres whatever the geometry's unit: the regulariser weights (and
+    # their defaults, tuned in mm) then mean the same for the same physical scan written in cm
+    # or m (in cm the images were 10x larger against the same data term: over-regularised).
+    mm_per_unit = _mm_per_unit(geometry.units)
+    if mm_per_unit != 1.0:
+        geometry = rescaled(geometry, mm_per_unit, "mm")
     projector, gradient = make_spectral_operators(geometry, device=device)
     p = torch.from_numpy(data).to(projector.device)
     result = reconstruct_bins(
@@ -55,7 +62,18 @@ def reconstruct_scan(
         callback=callback,
         engine=engine,
     )
-    return result.image.detach().cpu().numpy().astype(np.float32), result
+    images = result.image.detach().cpu().numpy() * mm_per_unit  # 1/mm -> 1/unit
+    return images.astype(np.float32), result
+
+
+def _mm_per_unit(units: str) -> float:
+    """Millimetres per geometry unit (pixel-like units count as mm: they carry no length)."""
+    from algorithms.io.gltf import UNIT_TO_METRES
+
+    key = units.strip().lower()
+    if key in ("px", "pixel", "voxel"):
+        return 1.0
+    return UNIT_TO_METRES[key] / 1e-3
 
 
 def parse_references(references: list[dict[str, Any]]) -> list[dict[str, Any]]:

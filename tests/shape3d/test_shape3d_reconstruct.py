@@ -437,3 +437,17 @@ def test_supersampled_detector_pools_to_the_pixel_mean():
     rays = raycast_mesh(v, f, 1.0, geo, supersample=3)  # the same 3 x 3 sub-rays, independently
     assert out.projections.shape == (3, 12, 12) and out.num_broken == 0
     np.testing.assert_allclose(out.projections.numpy(), rays, atol=2e-5)
+
+
+def test_nested_fits_default_to_the_benchmarked_edge_weight_and_flag_a_diverged_fit():
+    from workers.params.shape3d import Shape3DParams
+    from workers.pipelines.shape3d import _warnings
+
+    assert Shape3DParams().edge_weight() == 4.0
+    assert Shape3DParams(template="nested").edge_weight() == 1.0  # 4 tangled after a remesh
+    assert Shape3DParams(template="nested", edge=2.5).edge_weight() == 2.5
+    good = {"nesting_ok": True, "volumes": {"1": 0.5, "2": 0.06}}
+    assert _warnings(good) == []
+    bad = {"nesting_ok": False, "volumes": {"1": 0.5, "2": -0.06}}
+    notes = _warnings(bad)
+    assert len(notes) == 2 and "intersect" in notes[0] and "label(s) 2" in notes[1]

@@ -135,3 +135,25 @@ def test_bad_inputs_are_rejected():
         reconstruct_bins(projector, gradient, p, engine="gpu")
     with pytest.raises(ValueError):
         correlation_per_bin(np.zeros((2, 3, 3)), np.zeros((2, 4, 4)))
+
+
+@pytest.mark.parametrize("method", ["linf_vtv", "tnv"])
+def test_the_same_scan_in_cm_reconstructs_as_in_mm(method):
+    """Lengths in cm instead of mm: 10x the LACs per unit, nothing else (the regulariser used to
+    act 10x harder in cm: a simulant was missed, a false 'clear')."""
+    from dataclasses import replace
+
+    from algorithms.geometry import rescaled
+    from algorithms.spectral.screening import reconstruct_scan
+
+    mm = replace(_tiny_phantom(), voxel_size=1.0, units="mm")
+    geometry_mm = mm.geometry(9)
+    sinograms = mm.sinograms(geometry_mm)  # line integrals: unit-free
+    geometry_cm = rescaled(geometry_mm, 0.1, "cm")
+    in_mm, _ = reconstruct_scan(
+        sinograms, geometry_mm, method=method, lam=0.3, iterations=40, tol=0
+    )
+    in_cm, _ = reconstruct_scan(
+        sinograms, geometry_cm, method=method, lam=0.3, iterations=40, tol=0
+    )
+    np.testing.assert_allclose(in_cm, 10.0 * in_mm, rtol=1e-3, atol=1e-4 * float(in_cm.max()))

@@ -74,7 +74,15 @@ class Shape3DParams(AlgorithmParams):
         description="the result is the mean of the iterates after the learning-rate halving "
         "(Polyak averaging) instead of the last iterate",
     )
-    edge: Annotated[float, Field(ge=0.0, le=1e4, description="beta, eq. 10 weight (1-32)")] = 4.0
+    edge: Annotated[
+        float | None,
+        Field(
+            ge=0.0,
+            le=1e4,
+            description="beta, eq. 10 weight (1-32); default 4, or 1 for template=nested (the "
+            "benchmarked value: at 4 a nested fit tangled after the first remesh)",
+        ),
+    ] = None
     edge_tangential: bool = Field(
         True,
         description="the edge term moves vertices only within the surface (evens edge lengths "
@@ -151,6 +159,12 @@ class Shape3DParams(AlgorithmParams):
         "its in-plane lateral extent",
     )
     voxelize: bool = Field(False, description="also write segmentation.h5 on the volume grid")
+
+    def edge_weight(self) -> float:
+        """The edge weight used: ``edge``, or the template's default."""
+        if self.edge is not None:
+            return self.edge
+        return 1.0 if self.template == "nested" else 4.0
 
     @field_validator("attenuations")
     @classmethod

@@ -13,7 +13,7 @@ from algorithms.geometry import Fan2D, Parallel2D
 from algorithms.io.datasets import DatasetError, load_dataset
 from algorithms.io.gltf import MeshPart, write_mesh_glb
 from algorithms.io.outputs import write_convergence, write_json, write_segmentation
-from workers.params.dalm import DALMParams
+from workers.params.dalm import VERSION, DALMParams
 from workers.pipelines.context import JobContext
 
 _LOAD, _WRITE = 0.05, 0.95
@@ -75,7 +75,11 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         labels,
         mu_world,
         geometry_json=ds.geometry_json,
-        extra_attrs={"algorithm": "dalm", "params": params.model_dump(by_alias=True)},
+        extra_attrs={
+            "algorithm": "dalm",
+            "algorithm_version": VERSION,
+            "params": params.model_dump(mode="json", by_alias=True),
+        },
     )
     parts = []
     areas = alm.label_areas() * pixel**2

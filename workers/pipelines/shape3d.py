@@ -14,7 +14,7 @@ from algorithms.io.gltf import write_mesh_glb
 from algorithms.io.outputs import write_convergence, write_json, write_segmentation
 from algorithms.shape3d.raycast import voxelize
 from algorithms.shape3d.reconstruct import ShapeOptions, ShapeResult, reconstruct_shape
-from workers.params.shape3d import Shape3DParams
+from workers.params.shape3d import VERSION, Shape3DParams
 from workers.pipelines.context import JobContext
 
 _LOAD, _WRITE = 0.05, 0.95
@@ -36,7 +36,7 @@ def shape_options(params: Shape3DParams) -> ShapeOptions:
         detector_supersample=params.detector_supersample,
         detector_supersample_from=None if params.supersample_tail else 0,
         offset_refit_px=params.offset_refit_px,
-        edge=params.edge,
+        edge=params.edge_weight(),
         edge_tangential=params.edge_tangential,
         curvature_reference=params.curvature_reference,
         curvature_reference_passes=params.curvature_reference_passes,
@@ -110,8 +110,10 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "faces": {str(p.inside): int(len(p.faces)) for p in result.parts},
         "broken_pixels": result.broken_pixels,
         "nesting_ok": all(e["ok"] for e in nesting) if nesting else None,
+        "edge_used": params.edge_weight(),
         "events": result.events,
     }
+    summary["warnings"] = _warnings(summary)
     if params.voxelize:
         labels = label_volume(result, geometry)
         mu = np.zeros(int(labels.max(initial=0)) + 1 if labels.size else 1, dtype=np.float32)
@@ -123,7 +125,11 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
             labels,
             mu,
             geometry_json=ds.geometry_json,
-            extra_attrs={"algorithm": "shape3d", "params": params.model_dump()},
+            extra_attrs={
+                "algorithm": "shape3d",
+                "algorithm_version": VERSION,
+                "params": params.model_dump(mode="json", by_alias=True),
+            },
         )
     seconds = time.perf_counter() - started
     summary["seconds"] = seconds
@@ -144,5 +150,21 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "attenuations": summary["attenuations"],
         "volumes": summary["volumes"],
         "nesting_ok": summary["nesting_ok"],
+        "edge_used": summary["edge_used"],
+        "warnings": summary["warnings"],
         "seconds": seconds,
     }
+
+
+def _warnings(summary: dict[str, Any]) -> list[str]:
+    """A fit that finished but cannot be trusted says so (a tangled or inverted mesh)."""
+    notes = []
+    if summary["nesting_ok"] is False:
+        notes.append("the nested surfaces intersect (nesting check failed): the fit is unreliable")
+    negative = [k for k, v in summary["volumes"].items() if v < 0]
+    if negative:
+        notes.append(
+            f"material volume of label(s) {', '.join(negative)} is negative (a surface turned "
+            "inside out): the fit diverged; try a smaller edge or learning_rate"
+        )
+    return notes

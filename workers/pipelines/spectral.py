@@ -174,12 +174,15 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
         images, refs, params.erosion, _refit_inputs(params, sinograms, geometry)
     )
     energies = np.asarray(dataset.energies_kev, dtype=np.float64)
-    calibration = calibrate(
-        measured,
-        energies,
-        zeff_exponent=params.zeff_exponent,
-        energy_edges_kev=_energy_edges(ctx.dataset_path, energies),
-    )
+    try:
+        calibration = calibrate(
+            measured,
+            energies,
+            zeff_exponent=params.zeff_exponent,
+            energy_edges_kev=_energy_edges(ctx.dataset_path, energies),
+        )
+    except ValueError as exc:  # e.g. a reference roi on air: the input's fault (exit 2, 422)
+        raise DatasetError(f"cannot calibrate on these references: {exc}") from None
     calibration.meta = {
         "algorithm": "spectral-calibrate",
         "algorithm_version": VERSION,
