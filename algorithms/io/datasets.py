@@ -102,6 +102,7 @@ class _Source:
     file: h5py.File | None = None
     stored_shape: tuple[int, ...] | None = None  # .npy: the array's own shape, for messages
     angle_name: str = "angles"  # where angles_deg came from, for messages
+    angle_units_given: bool = True  # False: the angle dataset had no ``units`` attribute
 
 
 def _format_bytes(n: int) -> str:
@@ -385,6 +386,7 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError
         energies_kev=energies,
         file=f,
         angle_name="/exchange/theta",
+        angle_units_given=theta is None or bool(_units_attr(f["exchange/theta"])),
     )
 
 
@@ -426,6 +428,7 @@ def _open_nxtomo(
         frame_index=proj,
         file=f,
         angle_name=str(angles_ds.name),
+        angle_units_given=bool(_units_attr(angles_ds)),
     )
 
 
@@ -729,6 +732,33 @@ def _slab_geometry(geometry: Geometry, rows: tuple[int, int]) -> Geometry:
     return replace(geometry, det_rows=r1 - r0, volume=slab_vol)
 
 
+def _likely_mistakes(
+    src: _Source, dtype: np.dtype, preprocessed: bool, geometry_source: str
+) -> list[str]:
+    """Input that follows the contract but is probably not what the user meant: said, not
+    refused (theta in radians without a units attribute; raw counts without flats and darks)."""
+    notes = []
+    angles = src.angles_deg
+    if (
+        angles is not None
+        and not src.angle_units_given
+        and geometry_source == "default"
+        and angles.size >= 8
+        and 0 < float(np.ptp(angles)) <= 2 * np.pi * 1.01
+    ):
+        notes.append(
+            f"{src.angle_name} spans only {float(np.ptp(angles)):.3g} degrees and has no units "
+            "attribute: if the angles are radians, set its units attribute to 'rad'"
+        )
+    if not preprocessed and np.dtype(dtype).kind in "iu":
+        notes.append(
+            f"{src.data_name} holds integers but no flats and darks were given, so it is taken "
+            "as line integrals; raw counts need flats and darks (Data Exchange data_white and "
+            "data_dark, NXtomo image_key 1 and 2)"
+        )
+    return notes
+
+
 def _validate_rows(rows: tuple[int, int] | None, n_rows: int) -> tuple[int, int] | None:
     if rows is None:
         return None
@@ -807,6 +837,7 @@ def _load(
         # A .npy memmap is read-only: copy it, so the arrays handed on are ordinary and writable.
         data = raw.astype(np.float32, copy=not raw.flags.writeable)
         preprocessed = False
+    warnings = _likely_mistakes(src, raw.dtype, preprocessed, source_of_geometry)
     _check_finite(data, src.data_name)
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
@@ -837,6 +868,7 @@ def _load(
             "center_offset_estimated": offset_used is not None and center_offset is None,
             "center_offset_method": center_method,
             "preprocessed": preprocessed,
+            "warnings": warnings,
             "full_shape": list(shape),
             "full_geometry_json": full_json,
         },

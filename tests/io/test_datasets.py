@@ -485,3 +485,18 @@ def test_file_geometry_problems_are_named_and_a_request_geometry_overrides_them(
     (tmp_path / "notes.npy").write_text("angles, det\n")
     with pytest.raises(DatasetError, match="no NumPy header"):
         load_dataset(tmp_path / "notes.npy")
+
+
+def test_likely_mistakes_are_said_not_refused(tmp_path: Path, rng: np.random.Generator) -> None:
+    """theta in radians without a units attribute, and integer counts without flats: the
+    contract reads both as given (degrees, line integrals), the dataset says what it assumed."""
+    radians = np.linspace(0.0, np.pi, 12, endpoint=False)
+    write_data_exchange(tmp_path / "r.h5", _sino(rng), radians)
+    (note,) = load_dataset(tmp_path / "r.h5").meta["warnings"]
+    assert "units attribute to 'rad'" in note
+    counts = (rng.random((len(THETA), 1, 16)) * 1000).astype(np.uint16)
+    write_data_exchange(tmp_path / "c.h5", counts, THETA)
+    (note,) = load_dataset(tmp_path / "c.h5").meta["warnings"]
+    assert "no flats and darks" in note
+    write_data_exchange(tmp_path / "ok.h5", _sino(rng), THETA)
+    assert load_dataset(tmp_path / "ok.h5").meta["warnings"] == []

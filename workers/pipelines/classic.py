@@ -248,6 +248,7 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
         "final_relative_residual": residual,
         "seconds": round(seconds, 3),
         **extra,
+        "warnings": list(ds.meta.get("warnings", [])),
     }
     write_convergence(ctx.artifact("convergence.json"), records, **summary)
     ctx.progress(stage="done", fraction=1.0, message="")

@@ -123,4 +123,5 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         "seconds": seconds,
         "center_offset_used": ds.meta.get("center_offset_used"),
         "starts": result.starts,
+        "warnings": list(ds.meta.get("warnings", [])),
     }

@@ -113,7 +113,7 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "edge_used": params.edge_weight(),
         "events": result.events,
     }
-    summary["warnings"] = _warnings(summary)
+    summary["warnings"] = list(ds.meta.get("warnings", [])) + _warnings(summary)
     if params.voxelize:
         labels = label_volume(result, geometry)
         mu = np.zeros(int(labels.max(initial=0)) + 1 if labels.size else 1, dtype=np.float32)

@@ -122,6 +122,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
         "center_offset_used": ds.meta.get("center_offset_used"),
         "rows": ds.meta.get("rows"),
         "seconds": round(time.perf_counter() - start, 3),
+        "warnings": list(ds.meta.get("warnings", [])),
     }
     write_convergence(ctx.artifact("convergence.json"), result.convergence, **summary)
     ctx.progress(stage="done", fraction=1.0, message="")
