@@ -216,27 +216,29 @@ def test_divergent_geometries_round_trip(tmp_path: Path, kind: str) -> None:
     np.testing.assert_array_equal(ds.data, sim.data)
 
 
-def test_auto_centre_on_a_limited_arc_uses_the_centre_of_mass_fit(tmp_path: Path) -> None:
-    geo = default_geometry("parallel2d", size=48, angles=60, arc_deg=120).with_center_offset(-1.5)
-    sim = simulate("six_materials", SimulationRequest(geometry=geo))
+@pytest.mark.parametrize(
+    ("kind", "phantom", "angles", "arc", "offset", "method", "tolerance"),
+    [
+        # a limited parallel arc: Vo's half-turn method cannot, the centre-of-mass fit can
+        ("parallel2d", "six_materials", 60, 120, -1.5, "centre-of-mass", 0.5),
+        # a 230-degree fan short scan: conjugate rays (the centre-of-mass fit was 1.9 px off)
+        ("fan2d", "shepp_logan", 115, 230, 2.0, "fan-conjugate", 0.1),
+    ],
+)
+def test_auto_centre_picks_the_method_the_scan_allows(
+    tmp_path: Path, kind, phantom, angles, arc, offset, method, tolerance
+) -> None:
+    geo = default_geometry(
+        kind, size=48 if kind == "parallel2d" else 64, angles=angles, arc_deg=arc
+    )
+    geo = geo.with_center_offset(offset)
+    sim = simulate(phantom, SimulationRequest(geometry=geo))
     auto = geometry_to_json(geo)
     auto["center_offset"] = "auto"
-    write_data_exchange(tmp_path / "l.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
-    ds = load_dataset(tmp_path / "l.h5")
-    assert ds.meta["center_offset_method"] == "centre-of-mass"
-    assert abs(ds.meta["center_offset_used"] + 1.5) < 0.5
-
-
-def test_auto_centre_of_a_fan_short_scan_uses_conjugate_rays(tmp_path: Path) -> None:
-    # the centre-of-mass fit, used before, was 1.9 px off on this 230-degree short scan
-    geo = default_geometry("fan2d", size=64, angles=115, arc_deg=230).with_center_offset(2.0)
-    sim = simulate("shepp_logan", SimulationRequest(geometry=geo))
-    auto = geometry_to_json(geo)
-    auto["center_offset"] = "auto"
-    write_data_exchange(tmp_path / "s.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
-    ds = load_dataset(tmp_path / "s.h5")
-    assert ds.meta["center_offset_method"] == "fan-conjugate"
-    assert abs(ds.meta["center_offset_used"] - 2.0) < 0.1
+    write_data_exchange(tmp_path / "a.h5", sim.data, np.rad2deg(geo.angles_array()), auto)
+    ds = load_dataset(tmp_path / "a.h5")
+    assert ds.meta["center_offset_method"] == method
+    assert abs(ds.meta["center_offset_used"] - offset) < tolerance
 
 
 # ------------------------------------------------------------------ flats, darks and angles
