@@ -228,6 +228,9 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
                     413, f"form field {state['name']!r} is larger than {MAX_FORM_FIELD} bytes"
                 )
 
+    def on_end() -> None:
+        state["closed"] = True
+
     def on_part_end() -> None:
         if state["name"] == "file":
             got.filename = state["filename"] or "data.h5"
@@ -244,6 +247,7 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
             "on_headers_finished": on_headers_finished,
             "on_part_data": on_part_data,
             "on_part_end": on_part_end,
+            "on_end": on_end,
         },
     )
     try:
@@ -253,6 +257,14 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
                 await writer.put(piece)
             pending.clear()
         parser.finalize()
+        if not state.get("closed"):
+            # python-multipart's finalize does not check this: a body cut off mid-upload (a
+            # proxy or client dropping the tail) would otherwise be stored as if complete.
+            raise Problem(
+                400,
+                "malformed multipart body: it ends before its closing boundary "
+                f"(--{boundary.decode('latin-1')}--); the upload was probably cut off",
+            )
         for piece in pending:
             writer.put_sync(piece)
     except MultipartParseError as exc:

@@ -285,6 +285,24 @@ def test_malformed_multipart_is_400(client: TestClient, settings: Settings) -> N
     assert_nothing_stored(client, settings)
 
 
+def test_multipart_cut_off_before_its_closing_boundary_is_400(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    boundary = "b1c2d3e4f5"
+    data = write_dx(tmp_path / "cut.h5").read_bytes()
+    head = (
+        f"--{boundary}\r\ncontent-disposition: form-data; name=\"file\"; filename=\"cut.h5\"\r\n"
+        "content-type: application/x-hdf5\r\n\r\n"
+    ).encode()
+    whole = head + data + f"\r\n--{boundary}--\r\n".encode()
+    headers = {"content-type": f"multipart/form-data; boundary={boundary}"}
+    # The same bytes with the tail lost: a dataset must not be stored from them.
+    response = client.post("/v1/datasets", content=head + data[: len(data) // 2], headers=headers)
+    assert_problem(response, 400, "closing boundary")
+    assert_nothing_stored(client, settings)
+    assert client.post("/v1/datasets", content=whole, headers=headers).status_code == 201
+
+
 def test_two_file_parts_are_422_and_nothing_stored(
     client: TestClient, settings: Settings, tmp_path: Path
 ) -> None:
