@@ -103,6 +103,7 @@ class _Source:
     stored_shape: tuple[int, ...] | None = None  # .npy: the array's own shape, for messages
     angle_name: str = "angles"  # where angles_deg came from, for messages
     angle_units_given: bool = True  # False: the angle dataset had no ``units`` attribute
+    notes: tuple[str, ...] = ()  # warnings found while opening (e.g. several NXtomo entries)
 
 
 def _format_bytes(n: int) -> str:
@@ -194,10 +195,17 @@ def _open_hdf5(path: Path) -> h5py.File:
 
 
 def _find_nxtomo_entry(f: h5py.File) -> h5py.Group | None:
+    """The first NXtomo group in visiting order (the one every reader here uses)."""
+    found = _nxtomo_entries(f)
+    return found[0] if found else None
+
+
+def _nxtomo_entries(f: h5py.File) -> list[h5py.Group]:
+    """Every NXtomo group of the file, in h5py's visiting order (by name)."""
     found: list[h5py.Group] = []
 
     def visit(name: str, obj: Any) -> None:
-        if not isinstance(obj, h5py.Group) or found:
+        if not isinstance(obj, h5py.Group):
             return
         definition = obj.get("definition")
         text = ""
@@ -213,7 +221,7 @@ def _find_nxtomo_entry(f: h5py.File) -> h5py.Group | None:
             found.append(obj)
 
     f.visititems(visit)
-    return found[0] if found else None
+    return found
 
 
 def _nx_get(entry: h5py.Group, key: str, overrides: dict[str, str] | None) -> Any:
@@ -429,6 +437,19 @@ def _open_nxtomo(
         file=f,
         angle_name=str(angles_ds.name),
         angle_units_given=bool(_units_attr(angles_ds)),
+        notes=_other_entries_note(f, root),
+    )
+
+
+def _other_entries_note(f: h5py.File, read: h5py.Group) -> tuple[str, ...]:
+    """A warning when the file holds NXtomo entries beside the one read (several scans)."""
+    others = [g.name for g in _nxtomo_entries(f) if g.name != read.name]
+    if not others:
+        return ()
+    shown = ", ".join(others[:5]) + (", …" if len(others) > 5 else "")
+    return (
+        f"the file has {len(others) + 1} NXtomo entries; only {read.name} is read (also there: "
+        f"{shown}); write one scan per file to reconstruct the others",
     )
 
 
@@ -756,7 +777,7 @@ def _likely_mistakes(
             "as line integrals; raw counts need flats and darks (Data Exchange data_white and "
             "data_dark, NXtomo image_key 1 and 2)"
         )
-    return notes
+    return [*src.notes, *notes]
 
 
 def _validate_rows(rows: tuple[int, int] | None, n_rows: int) -> tuple[int, int] | None:

@@ -74,6 +74,20 @@ def test_flat_dark_log_and_nxtomo_image_keys(tmp_path: Path) -> None:
     assert info["format"] == "nxtomo" and info["raw"]
 
 
+def test_several_nxtomo_entries_read_the_first_and_say_so(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=24, angles=12)
+    sim = simulate("ring", SimulationRequest(geometry=geo, photons=2e4, seed=2))
+    write_nxtomo(tmp_path / "two.nxs", sim.data, THETA, flats=sim.flat, darks=sim.dark)
+    with h5py.File(tmp_path / "two.nxs", "a") as f:
+        f.copy("entry", "entry_b")
+    ds = load_dataset(tmp_path / "two.nxs")
+    assert ds.meta["format"] == "nxtomo"
+    (note,) = [w for w in ds.meta["warnings"] if "NXtomo entries" in w]
+    assert "only /entry is read" in note and "/entry_b" in note
+    write_nxtomo(tmp_path / "one.nxs", sim.data, THETA, flats=sim.flat, darks=sim.dark)
+    assert not any("NXtomo entries" in w for w in load_dataset(tmp_path / "one.nxs").meta["warnings"])
+
+
 def test_nxtomo_paths_can_be_overridden(tmp_path: Path, rng: np.random.Generator) -> None:
     with h5py.File(tmp_path / "odd.h5", "w") as f:
         f["scan/frames"] = _sino(rng, rows=2)
