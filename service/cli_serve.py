@@ -165,6 +165,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
                 dataset = client.upload_resumable(args.file, geometry=geometry)
             else:
                 dataset = client.upload(args.file, geometry=geometry)
+            for note in dataset.get("warnings") or []:  # stored, but probably not what was meant
+                print(f"tomoseg submit: warning: {note}", file=sys.stderr)
             try:
                 job = client.submit(dataset["id"], args.algorithm, params)
             except ApiError:

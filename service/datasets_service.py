@@ -66,6 +66,7 @@ def dataset_public(row: DatasetRow) -> DatasetPublic:
         geometry=row.geometry,
         registered=row.registered,
         created=as_utc(row.created) or row.created,
+        warnings=list(row.shape.get("warnings", [])),
     )
 
 
@@ -110,7 +111,12 @@ async def finalize_dataset(
         path=str(path),
         registered=registered,
         format=info["format"],
-        shape={"shape": info["shape"], "kind": info.get("kind", "projections")},
+        # The JSON column holds what inspection found beside the shape (no schema migration).
+        shape={
+            "shape": info["shape"],
+            "kind": info.get("kind", "projections"),
+            "warnings": info.get("warnings", []),
+        },
         dtype=info["dtype"],
         size=size,
         sha256=sha256,

@@ -146,6 +146,7 @@ def inspect_file(
         "dtype": info["dtype"],
         "geometry": info["geometry"],
         "kind": info.get("kind", "projections"),
+        "warnings": list(info.get("warnings", [])),
     }
 
 

@@ -29,6 +29,10 @@ class DatasetPublic(BaseModel):
     geometry: dict[str, Any] | None
     registered: bool
     created: datetime
+    warnings: list[str] = Field(
+        default_factory=list,
+        description="input that is valid but probably a mistake (e.g. radians without units)",
+    )
 
 
 class DatasetList(BaseModel):

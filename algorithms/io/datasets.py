@@ -902,7 +902,8 @@ def inspect_dataset(
     nxtomo_paths: dict[str, str] | None = None,
     max_bytes: int | None = None,
 ) -> dict[str, Any]:
-    """Cheap validation without reading the data: ``{format, shape, dtype, geometry, kind}``.
+    """Cheap validation without reading the data: ``{format, shape, dtype, geometry, kind, raw,
+    warnings}`` (``warnings`` as ``load_dataset``'s ``meta["warnings"]``).
 
     Checks the format, the datasets, dtype, shape against the geometry, the angle list, the size
     bound, NaN/Inf in the first, middle and last projection, and NaN/Inf or an empty stack in the
@@ -943,6 +944,9 @@ def inspect_dataset(
             "geometry_source": source_of_geometry,
             "kind": "spectral" if len(shape) == 4 else "projections",
             "raw": src.white is not None,
+            "warnings": _likely_mistakes(
+                src, np.dtype(src.data.dtype), src.white is not None, source_of_geometry
+            ),
         }
     except (OSError, KeyError, RuntimeError) as exc:
         raise DatasetError(f"{p.name} is a truncated or corrupt HDF5 file ({exc})") from None

@@ -85,7 +85,9 @@ def test_several_nxtomo_entries_read_the_first_and_say_so(tmp_path: Path) -> Non
     (note,) = [w for w in ds.meta["warnings"] if "NXtomo entries" in w]
     assert "only /entry is read" in note and "/entry_b" in note
     write_nxtomo(tmp_path / "one.nxs", sim.data, THETA, flats=sim.flat, darks=sim.dark)
-    assert not any("NXtomo entries" in w for w in load_dataset(tmp_path / "one.nxs").meta["warnings"])
+    assert not any(
+        "NXtomo entries" in w for w in load_dataset(tmp_path / "one.nxs").meta["warnings"]
+    )
 
 
 def test_nxtomo_paths_can_be_overridden(tmp_path: Path, rng: np.random.Generator) -> None:

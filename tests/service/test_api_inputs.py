@@ -291,7 +291,7 @@ def test_multipart_cut_off_before_its_closing_boundary_is_400(
     boundary = "b1c2d3e4f5"
     data = write_dx(tmp_path / "cut.h5").read_bytes()
     head = (
-        f"--{boundary}\r\ncontent-disposition: form-data; name=\"file\"; filename=\"cut.h5\"\r\n"
+        f'--{boundary}\r\ncontent-disposition: form-data; name="file"; filename="cut.h5"\r\n'
         "content-type: application/x-hdf5\r\n\r\n"
     ).encode()
     whole = head + data + f"\r\n--{boundary}--\r\n".encode()
@@ -571,3 +571,20 @@ def test_hdf5_references_to_other_files_cannot_read_outside_what_a_client_may(
         )
     else:
         assert final["state"] == "failed" and "changed since" in final["error"]["message"]
+
+
+def test_upload_answers_with_warnings_for_likely_mistakes(
+    client: TestClient, tmp_path: Path
+) -> None:
+    """Valid but probably wrong input (theta in radians without units) is stored and named."""
+    path = write_dx(tmp_path / "rad.h5", shape=(12, 1, 16), theta=False)
+    with h5py.File(path, "a") as fh:
+        fh["exchange/theta"] = np.linspace(0, np.pi, 12, endpoint=False)
+    response = upload(client, path)
+    assert response.status_code == 201, response.text
+    (note,) = response.json()["warnings"]
+    assert "units attribute to 'rad'" in note
+    dataset_id = response.json()["id"]
+    assert client.get(f"/v1/datasets/{dataset_id}").json()["warnings"] == [note]
+    clean = upload(client, write_dx(tmp_path / "deg.h5", shape=(12, 1, 16)))
+    assert clean.status_code == 201 and clean.json()["warnings"] == []
