@@ -115,6 +115,9 @@ class GeometrySpec(BaseModel):
             raise ValueError(f"volume.shape must have {3 if is3d else 2} entries for {self.type}")
         if isinstance(self.center_offset, float) and not math.isfinite(self.center_offset):
             raise ValueError("center_offset must be finite")
+        # The domain object's own checks (axis on the detector, source outside the grid, …), so
+        # an impossible geometry is refused where it is given, not when a job first builds it.
+        self.to_geometry(center_offset=0.0 if self.center_offset == "auto" else None)
         return self
 
     def angle_list_deg(self) -> list[float]:

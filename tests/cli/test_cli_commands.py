@@ -133,6 +133,18 @@ def test_bad_files_exit_2(tmp_path: Path, capsys) -> None:
     assert code == 2 and "unknown phantom" in err
 
 
+def test_impossible_geometry_exits_2(dataset: Path, tmp_path: Path, capsys) -> None:
+    with h5py.File(dataset) as f:
+        geo = json.loads(f["tomoseg/geometry"][()])
+    off = tmp_path / "off.json"
+    off.write_text(json.dumps({**geo, "center_offset": 70}))
+    code, _, err = _run(
+        ["reconstruct", str(dataset), "-a", "fbp", "--geometry", str(off), "-o", str(tmp_path)],
+        capsys,
+    )
+    assert code == 2 and "outside the 24-pixel detector" in err and len(err.splitlines()) == 1
+
+
 def test_failure_exits_1(dataset: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     def boom(ctx, params):
         raise RuntimeError("disk on fire")

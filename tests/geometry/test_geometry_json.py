@@ -204,3 +204,32 @@ def test_nonsense_geometries_are_refused_with_the_reason() -> None:
                 "center_offset": 9,
             }
         )
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"center_offset": 70}, "outside the 128-pixel detector"),
+        (
+            {
+                "type": "fan2d",
+                "source_origin": 30,
+                "origin_detector": 100,
+                "volume": {"shape": [128, 128], "voxel_size": [1, 1]},
+            },
+            "lies inside the volume grid",
+        ),
+    ],
+)
+def test_impossible_geometry_json_is_a_validation_error(
+    change: dict[str, object], reason: str
+) -> None:
+    """parse_geometry (uploads, job overrides, the CLI) refuses what to_geometry would refuse."""
+    spec = {"type": "parallel2d", "angles_deg": [0.0, 90.0], "detector": {"count": 128}} | change
+    with pytest.raises(ValidationError, match=reason):
+        parse_geometry(spec)
+    parse_geometry(
+        {**spec, "center_offset": "auto"}
+        if "center_offset" in change
+        else spec | {"source_origin": 300}
+    )

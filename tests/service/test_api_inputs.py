@@ -588,3 +588,21 @@ def test_upload_answers_with_warnings_for_likely_mistakes(
     assert client.get(f"/v1/datasets/{dataset_id}").json()["warnings"] == [note]
     clean = upload(client, write_dx(tmp_path / "deg.h5", shape=(12, 1, 16)))
     assert clean.status_code == 201 and clean.json()["warnings"] == []
+
+
+def test_impossible_geometry_is_refused_at_upload_and_at_submission(
+    client: TestClient, tmp_path: Path
+) -> None:
+    path = write_dx(tmp_path / "g.h5")
+    off = geometry_2d() | {"center_offset": 70}
+    with open(path, "rb") as fh:
+        response = client.post(
+            "/v1/datasets", files={"file": ("g.h5", fh)}, data={"geometry": json.dumps(off)}
+        )
+    assert_problem(response, 422, "outside the 16-pixel detector")
+    dataset_id = upload(client, path).json()["id"]
+    job = client.post(
+        "/v1/jobs",
+        json={"dataset_id": dataset_id, "algorithm": "fbp", "params": {}, "geometry": off},
+    )
+    assert_problem(job, 422, "outside the 16-pixel detector")
