@@ -166,8 +166,12 @@ async def receive_raw(request: Request, target: Path, limit: int) -> Received:
     return Received(filename=target.name, size=guard.total, sha256=digest)
 
 
-async def receive_multipart(request: Request, target: Path, limit: int) -> Received:
-    """Parse multipart/form-data as it arrives; field ``file`` goes straight to ``target``."""
+async def receive_multipart(
+    request: Request, target: Path, limit: int, fields: tuple[str, ...] = ("geometry",)
+) -> Received:
+    """Parse multipart/form-data as it arrives; field ``file`` goes straight to ``target``, the
+    named small ``fields`` are kept, and any other field is refused (422) before it is read, so
+    extra parts cannot grow memory past the upload limit."""
     _, options = parse_options_header(request.headers.get("content-type", ""))
     boundary = options.get(b"boundary")
     if not boundary:
@@ -204,6 +208,13 @@ async def receive_multipart(request: Request, target: Path, limit: int) -> Recei
                 422,
                 f"form field {state['name']!r} given more than once",
                 errors=[{"field": state["name"], "message": "given more than once"}],
+            )
+        if state["name"] != "file" and state["name"] not in fields:
+            expected = ", ".join(repr(n) for n in ("file", *fields))
+            raise Problem(
+                422,
+                f"unknown form field {state['name']!r}: an upload takes {expected}",
+                errors=[{"field": state["name"] or "(unnamed)", "message": "unknown field"}],
             )
         names_seen.add(state["name"])
         filename = disp.get(b"filename")

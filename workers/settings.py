@@ -43,6 +43,8 @@ class Settings(BaseSettings):
     api_keys: list[ApiKeySpec] = []
     # Limits: every one bounded and configurable.
     max_upload_bytes: int = Field(default=8 * 1024**3, ge=1)
+    # Any other request body (job and registration JSON): read whole, so kept small.
+    max_json_bytes: int = Field(default=8 * 1024**2, ge=1024)
     max_array_elements: int = Field(default=2 * 1024**3, ge=1)
     max_dimension: int = Field(default=65_536, ge=1)
     max_iterations: int = Field(default=100_000, ge=1)

@@ -606,3 +606,36 @@ def test_impossible_geometry_is_refused_at_upload_and_at_submission(
         json={"dataset_id": dataset_id, "algorithm": "fbp", "params": {}, "geometry": off},
     )
     assert_problem(job, 422, "outside the 16-pixel detector")
+
+
+def test_json_bodies_are_bounded_before_anything_reads_them(
+    client: TestClient, settings: Settings
+) -> None:
+    """A job or registration body over max_json_bytes is 413, declared or chunked."""
+    big = b'{"dataset_id": "' + b"x" * (settings.max_json_bytes + 10) + b'"}'
+    declared = client.post("/v1/jobs", content=big, headers={"content-type": "application/json"})
+    assert_problem(declared, 413, "larger than")
+
+    def chunks() -> Any:
+        for start in range(0, len(big), 1 << 16):
+            yield big[start : start + (1 << 16)]
+
+    chunked = client.post(
+        "/v1/datasets", content=chunks(), headers={"content-type": "application/json"}
+    )
+    assert_problem(chunked, 413, "larger than")
+    small = client.post("/v1/jobs", json={"dataset_id": "ds_missing", "algorithm": "fbp"})
+    assert small.status_code == 404 or small.status_code == 422, small.text
+
+
+def test_unknown_multipart_fields_are_refused_before_they_are_read(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    path = write_dx(tmp_path / "f.h5")
+    with open(path, "rb") as fh:
+        response = client.post(
+            "/v1/datasets", files={"file": ("f.h5", fh)}, data={"extra0": "x" * 1000}
+        )
+    body = assert_problem(response, 422, "unknown form field 'extra0'")
+    assert body["errors"][0]["field"] == "extra0"
+    assert_nothing_stored(client, settings)
