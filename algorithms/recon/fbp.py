@@ -9,8 +9,12 @@ All geometries share one recipe (Kak & Slaney ch. 3; Feldkamp, Davis & Kress 198
   (u' = u / M, M the magnification), cosine pre-weighted by D / sqrt(D^2 + u'^2 [+ v'^2]) (D the
   source-origin distance), ramp-filtered along u', and backprojected with the distance weight
   1 / U^2, U = (D - x . s) / D, at u' = (x . e_u) / U (and v' = z / U for cone);
-- redundancy: 1/2 for a full 360-degree scan, Parker weights for a short scan (range < 2 pi, at
-  least pi + the full fan angle), pi / range for parallel beam over more than pi.
+- redundancy: the measurements of each line share a weight of one: 1/2 for a full 360-degree
+  scan on a centred detector, and on an offset ("half-acquisition") detector Wang's weights,
+  1 where the conjugate ray misses the detector and a smooth ramp across the overlap; Parker
+  weights for a short fan/cone scan (range < 2 pi, at least pi + the full fan angle); for
+  parallel beams over more than pi, per view (1/2 where the opposite direction is also in the
+  arc, 1 elsewhere, times the offset-detector weights).
 
 The ramp h is the band-limited Ram-Lak kernel built in the spatial domain (no DC error), applied by
 zero-padded FFT and multiplied by an optional window (shepp-logan, cosine, hamming, hann). When a
@@ -23,6 +27,7 @@ of the projector used by the iterative methods. A disk of attenuation 1 reconstr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Literal
 
@@ -140,6 +145,94 @@ def parker_weights(
     return np.clip(w, 0.0, 1.0)
 
 
+OFFSET_RAMP_PIXELS = 8.0  # narrowest ramp of the offset-detector weight, in detector pixels
+
+
+def offset_detector_weights(t: np.ndarray, pixel: float) -> np.ndarray:
+    """Weight per detector column for scans that see each line from both sides of the axis.
+
+    ``t``: column positions relative to the rotation axis (world units; the virtual detector for
+    fan and cone beams), ``pixel`` their spacing. A line through the column at ``t`` is measured
+    again at ``-t`` (the conjugate view), except where ``-t`` lies off a detector that is not
+    centred on the axis ("half acquisition", an offset detector): there it is measured once.
+    The weights satisfy w(t) + w(-t) = 1 where both exist and w = 1 where only ``t`` does
+    (Wang, Med. Phys. 29, 2002), rising smoothly (sin^2) over a ramp of at least
+    ``OFFSET_RAMP_PIXELS`` pixels, or the whole overlap when the offset is large, so the ramp
+    filter sees no step. A detector centred to within a quarter pixel gets 1/2 everywhere.
+    """
+    near, far = -float(t.min()), float(t.max())  # extent on either side of the axis
+    asymmetry = far - near
+    if abs(asymmetry) < 0.5 * pixel:
+        return np.full(t.shape, 0.5)
+    s = t if asymmetry > 0 else -t  # the long side is s > 0
+    overlap = max(min(near, far), 0.0)
+    ramp = min(overlap, max(abs(asymmetry), OFFSET_RAMP_PIXELS * pixel))
+    w = np.where(s > 0, 1.0, 0.0)
+    if ramp > 0:
+        low = 0.5 * np.sin(0.5 * np.pi * np.clip((s + overlap) / ramp, 0.0, 1.0)) ** 2
+        high = 1.0 - 0.5 * np.sin(0.5 * np.pi * np.clip((overlap - s) / ramp, 0.0, 1.0)) ** 2
+        w = np.where(s <= 0, low, high)
+        w = np.where(s > overlap, 1.0, w)
+    return w
+
+
+def conjugate_counts(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per view, how often the scanned arc holds its direction (``same``, itself included) and the
+    opposite one (``opposite``): theta + k pi inside the arc for even and odd k.
+
+    The arc is one interval, from the smallest to the largest angle widened by half a step at
+    each end (``angle_weights``' cells), so irregular and unsorted angles count as the range
+    they span, not by matching individual views.
+    """
+    d = angle_weights(angles)
+    order = np.argsort(angles)
+    lo = float(angles[order[0]] - 0.5 * d[order[0]])
+    hi = float(angles[order[-1]] + 0.5 * d[order[-1]])
+    eps = 1e-9 * max(1.0, hi - lo)
+    turns = int(np.ceil((hi - lo) / np.pi)) + 1
+    k = np.arange(-turns, turns + 1)
+    shifted = angles[:, None] + k[None, :] * np.pi
+    inside = (shifted >= lo - eps) & (shifted < hi - eps)
+    same = np.sum(inside & (k[None, :] % 2 == 0), axis=1)
+    opposite = np.sum(inside & (k[None, :] % 2 == 1), axis=1)
+    return np.maximum(same, 1), opposite
+
+
+def parallel_redundancy(angles: np.ndarray, t: np.ndarray, pixel: float) -> np.ndarray:
+    """Weights (angles, columns) for parallel beams over at least a half turn: every line's
+    measurements sum to one, also for arcs between a half and a full turn (each view whose
+    opposite direction is in the arc shares its lines with it) and for offset detectors."""
+    same, opposite = conjugate_counts(angles)
+    across = offset_detector_weights(t, pixel)
+    paired = across[None, :] / same[:, None]
+    single = 1.0 / same[:, None] * np.ones((1, t.size))
+    return np.where(opposite[:, None] > 0, paired, single)
+
+
+def _centred_on_axis(q: torch.Tensor, geometry: Geometry, t: np.ndarray, pixel: float):  # noqa: ANN202
+    """Zero columns added on the short side of an offset detector, so that it is symmetric about
+    the axis, with the geometry of the wider detector.
+
+    The ramp filter spreads the weighted data beyond the detector's edge, and the voxels that
+    project there need those values: reading zeros instead left a low-frequency bias of 2-5 %
+    on half-acquisition scans. A detector centred to within a quarter pixel is returned as is.
+    """
+    asymmetry = float(t.max() + t.min())  # far side minus near side
+    pad = int(math.ceil(abs(asymmetry) / pixel - 1e-6))
+    if abs(asymmetry) < 0.5 * pixel or pad == 0:
+        return q, geometry
+    zeros = torch.zeros((*q.shape[:-1], pad), dtype=q.dtype, device=q.device)
+    n_cols = q.shape[-1] + pad
+    if asymmetry < 0:  # the detector reaches further on the low-index side: pad the high side
+        wide, offset = torch.cat([q, zeros], dim=-1), geometry.center_offset - pad / 2.0
+    else:
+        wide, offset = torch.cat([zeros, q], dim=-1), geometry.center_offset + pad / 2.0
+    count = (
+        {"det_count": n_cols} if isinstance(geometry, Parallel2D | Fan2D) else {"det_cols": n_cols}
+    )
+    return wide, dataclasses.replace(geometry, center_offset=offset, **count)
+
+
 def _as_tensor(data: np.ndarray | torch.Tensor, shape: tuple[int, ...], device: torch.device):
     t = torch.as_tensor(np.asarray(data) if not isinstance(data, torch.Tensor) else data)
     t = t.to(device=device, dtype=torch.float32)
@@ -189,12 +282,14 @@ def field_of_view(geometry: Geometry) -> torch.Tensor:
     # outermost detector pixel centres (beyond them the interpolation reads zeros), from the axis
     half = (n_cols - 1) / 2.0 * spacing
     edges = np.array([-half, half]) - geometry.axis_u()
+    # over a full turn the long side of an offset detector sees the whole circle it spans
+    widest = np.max if _angular_range(geometry.angles_array()) >= 2.0 * math.pi * 0.99 else np.min
     if isinstance(geometry, Fan2D | Cone3D):
         d_so = geometry.source_origin
         virtual = np.abs(edges) / geometry.magnification
-        radius = float(np.min(d_so * np.sin(np.arctan(virtual / d_so))))
+        radius = float(widest(d_so * np.sin(np.arctan(virtual / d_so))))
     else:
-        radius = float(np.min(np.abs(edges)))
+        radius = float(widest(np.abs(edges)))
     grid = geometry.volume
     yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
     return torch.as_tensor(np.hypot(xx, yy) <= radius, dtype=torch.float32)
@@ -210,16 +305,23 @@ def _fbp_parallel(
     col_spacing = (
         geometry.det_spacing if isinstance(geometry, Parallel2D) else geometry.det_spacing[1]
     )
-    # parallel rays repeat every pi: weight a longer scan down to one coverage, and a limited
-    # arc up to the weight of one (as ASTRA does), which keeps the mean attenuation: the low
-    # frequencies are seen from every measured direction but only arc/pi of them are measured
-    redundancy = math.pi / scan_range if abs(scan_range - math.pi) > math.pi * 0.01 else 1.0
-    weights = torch.as_tensor(d_theta * redundancy, dtype=torch.float32, device=sino.device)
-    q = _filter_rows(sino, col_spacing, filter, _footprint(geometry, col_spacing))
+    n_cols = sino.shape[-1]
+    t = (np.arange(n_cols) - (n_cols - 1) / 2.0) * col_spacing - geometry.axis_u()
+    if scan_range < math.pi * 0.99:
+        # a limited arc is weighted up to one coverage (as ASTRA does), which keeps the mean
+        # attenuation: the low frequencies are seen from every measured direction but only
+        # arc/pi of them are measured
+        redundancy = np.full((len(d_theta), n_cols), math.pi / scan_range)
+    else:  # parallel rays repeat every pi: each line's measurements share a weight of one
+        redundancy = parallel_redundancy(geometry.angles_array(), t, col_spacing)
+    # applied before the ramp filter: the weights may vary along the detector
+    red = torch.as_tensor(redundancy * d_theta[:, None], dtype=torch.float32, device=sino.device)
+    weighted = sino * (red if sino.ndim == 2 else red[:, None, :])
+    weighted, wide = _centred_on_axis(weighted, geometry, t, col_spacing)
+    q = _filter_rows(weighted, col_spacing, filter, _footprint(geometry, col_spacing))
     if isinstance(geometry, Parallel3D):
         q = _average_rows(q, geometry.volume.voxel_size[0] / geometry.det_spacing[0])
-    q = q * (weights[:, None] if q.ndim == 2 else weights[:, None, None])
-    return backproject(q, _plan(geometry, col_spacing))
+    return backproject(q, _plan(wide, col_spacing))
 
 
 def _plan(geometry: Geometry, col_spacing: float) -> BackprojectionPlan:
@@ -276,17 +378,21 @@ def _fbp_divergent(
     gamma = np.arctan(u_virtual / d_so)
     max_fan = float(np.max(np.abs(gamma)))
     if scan_range >= 2.0 * math.pi * 0.99:
-        redundancy = np.full((angles.size, n_cols), math.pi / scan_range)
+        # the conjugate of (beta, gamma) is (beta + pi - 2 gamma, -gamma): mirrored about the
+        # axis on the virtual detector, as in parallel beam (1/2 each on a centred detector)
+        across = offset_detector_weights(u_virtual, col_spacing / mag)
+        redundancy = np.broadcast_to(across * (2.0 * math.pi / scan_range), (angles.size, n_cols))
     else:  # below pi + fan angle no weighting is exact; Parker's is still the least bad
         redundancy = parker_weights(angles, gamma, scan_range, max_fan)
         if scan_range < math.pi:  # a limited arc: scaled to one coverage, as in parallel beam
             redundancy = redundancy * (math.pi / scan_range)
     red = torch.as_tensor(redundancy * d_theta[:, None], dtype=torch.float32, device=dev)
     weighted = weighted * (red if weighted.ndim == 2 else red[:, None, :])
+    weighted, wide = _centred_on_axis(weighted, geometry, u_virtual, col_spacing / mag)
     q = _filter_rows(weighted, col_spacing / mag, filter, _footprint(geometry, col_spacing / mag))
     if isinstance(geometry, Cone3D):
         q = _average_rows(q, geometry.volume.voxel_size[0] * mag / geometry.det_spacing[0])
-    return backproject(q, _plan(geometry, col_spacing))
+    return backproject(q, _plan(wide, col_spacing))
 
 
 def _average_rows(q: torch.Tensor, footprint: float) -> torch.Tensor:

@@ -250,3 +250,82 @@ def test_fbp_of_views_all_at_one_angle_is_not_zero() -> None:
     geometry = Parallel2D(angles=(0.3,) * 6, det_count=48, volume=grid)
     data = line_integrals([Ellipse((0.0, 0.0), (8.0, 8.0))], *ray_bundle(geometry))
     assert float(np.abs(fbp(geometry, data.astype(np.float32)).numpy()).max()) > 0
+
+
+OFF_AXIS_DISKS = [
+    (0.0, 0.0, 5.0, 1.0),
+    (15.0, -5.0, 5.0, 0.5),
+    (-10.0, 25.0, 5.0, 0.8),
+    (-30.0, -10.0, 5.0, 0.3),
+]
+
+
+def _disk_errors(geometry, is3d: bool = False) -> np.ndarray:
+    """Relative error (%) of the mean inside each disk, from strip-averaged analytic data."""
+    shapes = [
+        Ellipsoid(center=(x, y, 0.0), axes=(r, r, r), value=mu)
+        if is3d
+        else Ellipse(center=(x, y), axes=(r, r), value=mu)
+        for x, y, r, mu in OFF_AXIS_DISKS
+    ]
+    data = np.mean(
+        [line_integrals(shapes, *ray_bundle(geometry, subpixel=(s, 0.0))) for s in (-0.25, 0.25)],
+        axis=0,
+    )
+    volume = fbp(geometry, data).numpy()
+    image = volume[volume.shape[0] // 2] if is3d else volume
+    grid = geometry.volume
+    yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
+    return np.array(
+        [
+            100.0 * (image[np.hypot(xx - x, yy - y) < 0.6 * r].mean() / mu - 1.0)
+            for x, y, r, mu in OFF_AXIS_DISKS
+        ]
+    )
+
+
+@pytest.mark.parametrize("kind", ["parallel2d", "fan2d", "cone3d"])
+def test_full_turn_on_an_offset_detector_half_acquisition(kind: str) -> None:
+    """The axis 24 of 64 pixels off centre over 360 degrees: rays beyond the short side are
+    measured once. Uniform 1/2 weights gave -7 to -33 % on the off-axis disks."""
+    angles = _angles(180 if kind != "cone3d" else 90, 2 * np.pi)
+    common = {"angles": angles, "center_offset": 24.0}
+    if kind == "parallel2d":
+        grid = VolumeGrid(shape=(80, 80), voxel_size=(1.0, 1.0))
+        geometry = Parallel2D(det_count=64, det_spacing=1.5, volume=grid, **common)
+    elif kind == "fan2d":
+        grid = VolumeGrid(shape=(80, 80), voxel_size=(1.0, 1.0))
+        geometry = Fan2D(
+            det_count=64,
+            det_spacing=1.5,
+            source_origin=120.0,
+            origin_detector=60.0,
+            volume=grid,
+            **common,
+        )
+    else:
+        grid = VolumeGrid(shape=(12, 80, 80), voxel_size=(1.0, 1.0, 1.0))
+        geometry = Cone3D(
+            det_rows=16,
+            det_cols=64,
+            det_spacing=(1.5, 1.5),
+            source_origin=120.0,
+            origin_detector=60.0,
+            volume=grid,
+            **common,
+        )
+    errors = _disk_errors(geometry, is3d=kind == "cone3d")
+    assert np.abs(errors).max() < 1.5, errors
+
+
+@pytest.mark.parametrize(("start", "stop", "count"), [(0, 213, 80), (37, 250, 80), (0, 270, 90)])
+def test_parallel_arcs_between_a_half_and_a_full_turn(
+    start: float, stop: float, count: int
+) -> None:
+    """Views whose opposite direction is also in the arc share its lines; a uniform pi/range
+    weight (ASTRA's) gave -15 to +15 % on some disks."""
+    angles = tuple(np.deg2rad(np.linspace(start, stop, count, endpoint=False)))
+    grid = VolumeGrid(shape=(80, 80), voxel_size=(1.0, 1.0))
+    geometry = Parallel2D(angles=angles, det_count=96, det_spacing=1.0, volume=grid)
+    errors = _disk_errors(geometry)
+    assert np.abs(errors).max() < 1.5, errors
