@@ -227,10 +227,12 @@ def _centred_on_axis(q: torch.Tensor, geometry: Geometry, t: np.ndarray, pixel: 
         wide, offset = torch.cat([q, zeros], dim=-1), geometry.center_offset - pad / 2.0
     else:
         wide, offset = torch.cat([zeros, q], dim=-1), geometry.center_offset + pad / 2.0
-    count = (
-        {"det_count": n_cols} if isinstance(geometry, Parallel2D | Fan2D) else {"det_cols": n_cols}
-    )
-    return wide, dataclasses.replace(geometry, center_offset=offset, **count)
+    wider: Geometry
+    if isinstance(geometry, Parallel2D | Fan2D):
+        wider = dataclasses.replace(geometry, center_offset=offset, det_count=n_cols)
+    else:
+        wider = dataclasses.replace(geometry, center_offset=offset, det_cols=n_cols)
+    return wide, wider
 
 
 def _as_tensor(data: np.ndarray | torch.Tensor, shape: tuple[int, ...], device: torch.device):
