@@ -192,6 +192,7 @@ def estimate_center_offset(
     geometry: Geometry,
     search_range: float | None = None,
     ratio: float = 0.5,
+    method: str = "auto",
 ) -> float:
     """Offset of the rotation axis from the detector centre (detector pixels, contract sign).
 
@@ -208,17 +209,25 @@ def estimate_center_offset(
     the mean squared mismatch is minimised. A full turn uses every ray; a short scan (at least a
     half turn, e.g. 180 degrees plus the fan angle) the rays whose conjugate lies inside the arc.
 
+    ``method="conjugate"`` (parallel beams over a full turn): conjugate rays as for fan beams,
+    view theta against theta + pi mirrored about the candidate axis, the mismatch normalised by
+    the signal compared. Unlike Vo's method it needs no untruncated projection, so it serves
+    offset-detector ("half-acquisition") scans, where the object reaches past the short side.
+
     The metric is scanned in half-pixel steps over ``[-search_range, search_range]`` (default a
     quarter of the detector) and refined by golden-section search. ``sinogram`` holds line
     integrals shaped like ``geometry.data_shape``; ``geometry.center_offset`` is ignored.
     """
     arr = _checked(sinogram, geometry)
-    if isinstance(geometry, Parallel2D | Parallel3D):
+    if isinstance(geometry, Parallel2D | Parallel3D) and method == "conjugate":
+        metric = _parallel_conjugate_objective(_parallel_sinogram(arr), geometry.angles_array())
+        n_cols = arr.shape[-1]
+    elif isinstance(geometry, Parallel2D | Parallel3D):
         metric = _vo_objective(_parallel_sinogram(arr), geometry.angles_array(), ratio)
         n_cols = arr.shape[-1]
     else:
         fan_sino, fan = _central_fan(arr, geometry)
-        metric = _conjugate_objective(fan_sino, fan)
+        metric = _conjugate_objective(fan_sino, fan, normalised=method == "conjugate")
         n_cols = fan.det_count
     limit = float(search_range if search_range is not None else n_cols / 4)
     candidates = np.arange(-limit, limit + 0.25, 0.5)
@@ -239,7 +248,51 @@ def _vo_objective(sino2d: np.ndarray, angles: np.ndarray, ratio: float):  # noqa
     return lambda offset: _vo_metric(half, flipped, offset, mask)
 
 
-def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
+SIGNAL_FLOOR = 0.01  # of the mean squared datum: an overlap with less signal tells nothing
+
+
+def _relative_mismatch(own: np.ndarray, conj: np.ndarray, floor: float) -> float:
+    """Sum of squared differences over the signal compared; 1 (no match) when the overlap holds
+    (almost) no signal, so an overlap of air alone cannot look like a perfect fit."""
+    signal = float(np.sum(own**2 + conj**2))
+    if signal < floor:
+        return 1.0
+    return float(np.sum((own - conj) ** 2)) / signal
+
+
+def _parallel_conjugate_objective(sino: np.ndarray, angles: np.ndarray):  # noqa: ANN202
+    """Full-turn parallel beam: p(theta + pi, u) = p(theta, 2 axis - u), compared where both
+    columns are on the detector, relative to the signal there (so an overlap of air alone, which
+    a wide search over half-acquisition offsets reaches, scores 1, not 0)."""
+    rel = np.mod(angles - angles.min(), 2 * np.pi)
+    order = np.argsort(rel)
+    ext_angles = np.append(rel[order], rel[order][0] + 2 * np.pi)
+    ext_sino = np.vstack([sino[order], sino[order][:1]])
+    gaps = np.diff(ext_angles)
+    if len(angles) < 16 or gaps.max() > 1.5 * np.median(gaps):
+        raise ValueError("parallel conjugate-ray centre estimation needs a full turn of angles")
+    target = np.mod(rel + np.pi, 2 * np.pi)
+    view = np.interp(target, ext_angles, np.arange(len(ext_angles)))
+    v0 = np.clip(np.floor(view).astype(np.int64), 0, len(ext_angles) - 2)
+    wv = (view - v0)[:, None]
+    conj_rows = (1 - wv) * ext_sino[v0] + wv * ext_sino[v0 + 1]  # the views at theta + pi
+    n_det = sino.shape[1]
+    cols = np.arange(n_det, dtype=np.float64)
+    floor = SIGNAL_FLOOR * float(np.mean(sino**2))
+
+    def metric(offset: float) -> float:
+        mirrored = 2.0 * ((n_det - 1) / 2.0 + offset) - cols
+        ok = (mirrored >= 0) & (mirrored <= n_det - 1)
+        if np.count_nonzero(ok) < max(4, 0.05 * n_det):
+            return np.inf  # too few columns seen from both sides to judge this offset
+        conj = np.stack([np.interp(mirrored[ok], cols, row) for row in conj_rows])
+        own = sino[:, ok]
+        return _relative_mismatch(own, conj, floor * own.size)
+
+    return metric
+
+
+def _conjugate_objective(sino: np.ndarray, fan: Fan2D, normalised: bool = False):  # noqa: ANN202
     angles = fan.angles_array()
     order = np.argsort(angles)
     sorted_angles = angles[order]
@@ -256,6 +309,7 @@ def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
         ext_angles, ext_sino = sorted_angles, sorted_sino
     n_det = fan.det_count
     scale = float(np.abs(sino).mean()) or 1.0
+    floor = SIGNAL_FLOOR * float(np.mean(sino**2))
 
     def metric(offset: float) -> float:
         g = fan.with_center_offset(offset)
@@ -283,6 +337,8 @@ def _conjugate_objective(sino: np.ndarray, fan: Fan2D):  # noqa: ANN202
         )
         if np.count_nonzero(ok) < 0.02 * ok.size:
             return np.inf  # too few measured conjugate pairs to judge this offset
+        if normalised:  # relative to the signal compared (see _parallel_conjugate_objective)
+            return _relative_mismatch(sino[ok], conj[ok], floor * np.count_nonzero(ok))
         return float(np.mean(((sino - conj)[ok] / scale) ** 2))
 
     return metric

@@ -678,6 +678,20 @@ def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float
     measured, for fan beams over a full turn, but 2 px off on a 230-degree fan short scan)."""
     from algorithms.preprocessing import estimate_center_offset
 
+    if _full_turn(geometry) and _truncated(data):
+        # an offset ("half-acquisition") detector: the object reaches past the short side, so
+        # Vo's method and the centre of mass fail (18 px found for a true 24); conjugate rays
+        # over nearly the whole detector do not
+        columns = data.shape[-1]
+        try:
+            offset = estimate_center_offset(
+                data, geometry, search_range=columns / 2.0 - 2.0, method="conjugate"
+            )
+        except ValueError:
+            pass
+        else:
+            kind = "parallel" if geometry.type in ("parallel2d", "parallel3d") else "fan"
+            return float(offset), f"{kind}-conjugate"
     if geometry.type in ("parallel2d", "parallel3d"):
         try:
             return float(estimate_center_offset(data, geometry)), "vo-fourier"
@@ -689,6 +703,22 @@ def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float
         except ValueError:
             pass  # less than a half turn: no conjugate rays to compare
     return _com_center_offset(data, geometry), "centre-of-mass"
+
+
+TRUNCATION_LEVEL = 0.05  # an edge column above this fraction of the peak: the object is cut
+
+
+def _truncated(data: np.ndarray) -> bool:
+    """True when the object reaches the detector's edge in some view (first or last column)."""
+    arr = np.asarray(data, dtype=np.float64)
+    peak = float(np.max(np.abs(arr))) if arr.size else 0.0
+    if peak <= 0:
+        return False
+    edges = np.abs(arr[..., [0, -1]])
+    per_view = edges.max(axis=-1)
+    per_view = per_view.max(axis=-1) if per_view.ndim > 1 else per_view
+    # in a fifth of the views or more: noise and a few odd views do not count
+    return bool(np.mean(per_view > TRUNCATION_LEVEL * peak) >= 0.2)
 
 
 def _full_turn(geometry: Geometry) -> bool:

@@ -239,6 +239,10 @@ def test_divergent_geometries_round_trip(tmp_path: Path, kind: str) -> None:
         ("parallel2d", "six_materials", 60, 120, -1.5, "centre-of-mass", 0.5),
         # a 230-degree fan short scan: conjugate rays (the centre-of-mass fit was 1.9 px off)
         ("fan2d", "shepp_logan", 115, 230, 2.0, "fan-conjugate", 0.1),
+        # full turns on offset ("half-acquisition") detectors, the object cut at the short
+        # side: Vo's method and the centre of mass found 18 px for a true 24
+        ("parallel2d", "shepp_logan", 120, 360, 16.0, "parallel-conjugate", 0.1),
+        ("fan2d", "shepp_logan", 120, 360, -20.0, "fan-conjugate", 0.1),
     ],
 )
 def test_auto_centre_picks_the_method_the_scan_allows(
