@@ -209,6 +209,8 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         from workers.catalog import load_pipeline
 
         summary = load_pipeline(entry)(ctx, params) or {}
+        if dataset is not None:
+            summary = _with_dataset_warnings(summary, dataset.shape.get("warnings") or [])
         state, error = "succeeded", None
     except JobCancelled as exc:
         state, error, summary = "cancelled", {"type": "cancelled", "message": str(exc)}, None
@@ -250,6 +252,19 @@ def _outdir(storage: Storage, row: JobRow) -> Path:
     if row.parent_id:
         return storage.job_dir(row.parent_id) / ".slabs" / row.id
     return storage.job_dir(row.id)
+
+
+def _with_dataset_warnings(summary: dict[str, Any], found: list[str]) -> dict[str, Any]:
+    """The upload's warnings first, then the job's own, each once.
+
+    At upload the geometry was read from the file alone, so warnings that only hold without a
+    request geometry (angles in radians without units) were found there; every job then passes
+    the stored geometry on, and would not find them again.
+    """
+    notes = [*found, *(summary.get("warnings") or [])]
+    if not notes:
+        return summary
+    return {**summary, "warnings": list(dict.fromkeys(notes))}
 
 
 def _json_safe(summary: Any) -> dict[str, Any] | None:

@@ -586,6 +586,9 @@ def test_upload_answers_with_warnings_for_likely_mistakes(
     assert "units attribute to 'rad'" in note
     dataset_id = response.json()["id"]
     assert client.get(f"/v1/datasets/{dataset_id}").json()["warnings"] == [note]
+    # jobs run on the geometry stored at upload, which hides the cause: the note is carried over
+    job = wait_state(client, submit_job(client, dataset_id, "fbp")["id"], ("succeeded", "failed"))
+    assert job["state"] == "succeeded" and job["summary"]["warnings"] == [note]
     clean = upload(client, write_dx(tmp_path / "deg.h5", shape=(12, 1, 16)))
     assert clean.status_code == 201 and clean.json()["warnings"] == []
 
