@@ -131,13 +131,13 @@ def list_datasets(
     principal: Reader,
     settings: SettingsDep,
     store: StoreDep,
-    page_size: PageSize = 50,
+    page_size: PageSize = None,
     page_token: PageToken = None,
 ) -> DatasetList:
-    check_page_size(settings, page_size)
+    size = check_page_size(settings, page_size)
     owner = None if principal.is_admin else principal.name
     try:
-        rows, token = store.list_datasets(owner, page_size=page_size, page_token=page_token)
+        rows, token = store.list_datasets(owner, page_size=size, page_token=page_token)
     except PageTokenError as exc:
         raise invalid_page_token(exc) from exc
     return DatasetList(items=[dataset_public(r) for r in rows], next_page_token=token)

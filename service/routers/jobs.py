@@ -67,15 +67,15 @@ def list_jobs(
     store: StoreDep,
     storage: StorageDep,
     state: JobState | None = None,
-    page_size: PageSize = 50,
+    page_size: PageSize = None,
     page_token: PageToken = None,
 ) -> JobList:
-    check_page_size(settings, page_size)
+    size = check_page_size(settings, page_size)
     try:
         rows, token = store.list_jobs(
             state=state,
             owner=None if principal.is_admin else principal.name,
-            page_size=page_size,
+            page_size=size,
             page_token=page_token,
         )
     except PageTokenError as exc:

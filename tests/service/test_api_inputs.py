@@ -642,3 +642,19 @@ def test_unknown_multipart_fields_are_refused_before_they_are_read(
     body = assert_problem(response, 422, "unknown form field 'extra0'")
     assert body["errors"][0]["field"] == "extra0"
     assert_nothing_stored(client, settings)
+
+
+def test_listings_default_to_the_deployments_page_limit_when_smaller(
+    settings: Settings, tmp_path: Path
+) -> None:
+    from service.main import create_app
+
+    small = settings.model_copy(update={"max_page_size": 3})
+    with TestClient(create_app(small)) as client:
+        for k in range(4):
+            assert upload(client, write_dx(tmp_path / f"{k}.h5", seed=k)).status_code == 201
+        page = client.get("/v1/datasets")
+        assert page.status_code == 200 and len(page.json()["items"]) == 3
+        assert page.json()["next_page_token"]
+        assert client.get("/v1/jobs").status_code == 200
+        assert_problem(client.get("/v1/jobs", params={"page_size": 4}), 422, "at most 3")
