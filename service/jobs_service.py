@@ -97,6 +97,15 @@ def submit_job(
         if existing is not None:
             return _replay(existing, body, entry.name, params_json, idempotency_key), False
     _iteration_limits(params_json, settings.max_iterations)
+    planned = getattr(params, "iterations_to_run", None)  # a preset's iterations, e.g. siren
+    if planned is not None and params_json.get("iterations") is None:
+        if planned() > settings.max_iterations:
+            raise Problem(
+                422,
+                f"params.iterations: the preset runs {planned()} iterations, over the limit of "
+                f"{settings.max_iterations}; set iterations",
+                errors=[{"field": "params.iterations", "message": "preset over the limit"}],
+            )
     _check_references(params_json, principal, store, storage)
     _check_server_paths(params_json, settings)
     dataset = store.get_dataset(body.dataset_id)

@@ -658,3 +658,24 @@ def test_listings_default_to_the_deployments_page_limit_when_smaller(
         assert page.json()["next_page_token"]
         assert client.get("/v1/jobs").status_code == 200
         assert_problem(client.get("/v1/jobs", params={"page_size": 4}), 422, "at most 3")
+
+
+def test_iteration_limit_covers_a_presets_iterations(settings: Settings, tmp_path: Path) -> None:
+    from algorithms.inr.fit import PRESETS
+    from service.main import create_app
+    from workers.params.siren import PRESET_ITERATIONS
+
+    assert PRESET_ITERATIONS == {name: p.iterations for name, p in PRESETS.items()}
+    limited = settings.model_copy(update={"max_iterations": 100})
+    with TestClient(create_app(limited)) as client:
+        dataset_id = upload(client, write_dx(tmp_path / "s.h5")).json()["id"]
+
+        def submit(params: dict[str, Any]) -> Any:
+            body = {"dataset_id": dataset_id, "algorithm": "siren", "params": params}
+            return client.post("/v1/jobs", json=body)
+
+        assert_problem(submit({}), 422, "the preset runs 1500 iterations")
+        assert_problem(submit({"preset": "paper"}), 422, "the preset runs 4500 iterations")
+        accepted = submit({"iterations": 20})
+        assert accepted.status_code == 202, accepted.text
+        client.post(f"/v1/jobs/{accepted.json()['id']}/cancel")

@@ -60,6 +60,16 @@ class SirenParams(AlgorithmParams):
     )
     seed: Annotated[int, Field(ge=0)] = 0
 
+    def iterations_to_run(self) -> int:
+        """The iterations the fit will take, preset included (for the service's limit)."""
+        if self.iterations is not None:
+            return self.iterations
+        return PRESET_ITERATIONS[self.preset or ("paper" if self.device == "cuda" else "fast")]
+
+
+# algorithms.inr.fit.PRESETS' iterations, here without importing torch (a test keeps them equal)
+PRESET_ITERATIONS = {"paper": 4500, "fast": 1500}
+
 
 ENTRIES = [
     AlgorithmEntry(
