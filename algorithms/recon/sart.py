@@ -145,7 +145,8 @@ def sart(
     interleaving; by default the angle index order is taken as the angular order.
 
     Records per sweep: ``residual`` = sqrt(sum_s ||y_s - A_s x||^2) accumulated during the sweep (each
-    subset's residual just before its update: free, slightly lagging) and ``objective`` = residual^2/2.
+    subset's residual just before its update: free, lagging), except the last sweep's, which is
+    ||y - A x|| of the final image; ``objective`` = residual^2/2.
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -183,6 +184,10 @@ def sart(
             x = x + relaxation * c_inv * sub.adjoint(r_inv * residual)
             if nonneg:
                 x = torch.clamp(x, min=0.0)
+        if sweep == iterations:
+            # the last record is the final image's own residual (one extra projection in all),
+            # so convergence.json ends where the summary's final_relative_residual does
+            res_sq = float(torch.sum((data - op.forward(x)) ** 2))
         current = x
         if reporter.report(
             sweep,

@@ -35,8 +35,8 @@ def sirt(
 
     R and C are the inverse row and column sums of A (Gregor & Benson 2008), so any relaxation in
     (0, 2) converges (without the constraint, to the R-weighted least-squares solution). Records per
-    iteration: ``residual`` = ||y - A x|| of the iterate entering the iteration (free: A x is needed
-    for the update anyway) and ``objective`` = residual^2 / 2.
+    iteration k: ``residual`` = ||y - A x_k|| of the iterate it produced (the next update needs A x_k
+    anyway, so only the last costs an extra projection) and ``objective`` = residual^2 / 2.
     """
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
@@ -52,12 +52,14 @@ def sirt(
     reporter = IterationReporter(callback, iterations, stage="sirt")
     data_norm = max(norm(data), 1e-30)
     stopped = False
+    residual = data - op.forward(x)
     for it in range(1, iterations + 1):
-        residual = data - op.forward(x)
-        res_norm = norm(residual)
         x = x + relaxation * c_inv * op.adjoint(r_inv * residual)
         if nonneg:
             x = torch.clamp(x, min=0.0)
+        # the residual of the new iterate: reported with it, and the next update's input
+        residual = data - op.forward(x)
+        res_norm = norm(residual)
         current = x
         if reporter.report(
             it,

@@ -66,8 +66,10 @@ def test_pipeline_writes_artifacts(sl2d, tmp_path: Path, params, min_psnr: float
         assert len(conv["records"]) >= 1 and conv["records"][-1]["residual"] is not None
     if isinstance(params, SIRTParams | SARTParams | CGLSParams):
         # the data misfit relative to the data: the same meaning in every method's records
+        # and the last record is the final image's (SIRT lagged one iteration, SART one sweep)
         last = conv["records"][-1]["relative_residual"]
-        assert last == pytest.approx(summary["final_relative_residual"], rel=0.2)
+        assert last == pytest.approx(summary["final_relative_residual"], rel=1e-3)
+        assert conv["records"][0]["relative_residual"] < 1.0  # not the zero start
     if isinstance(params, SARTParams):  # subsets=None resolved and reported
         assert summary["subsets_used"] == 45
 
