@@ -54,6 +54,14 @@ def artifact_listing(row: JobRow, storage: Storage) -> list[dict[str, Any]]:
     return row.artifacts if row.artifacts is not None else storage.artifacts(row.id)
 
 
+def _angle_count(shape: dict[str, Any]) -> int | None:
+    """Projections in a stored dataset (its shape is (angles, …), bins first when spectral)."""
+    dims = list(shape.get("shape") or [])
+    if shape.get("kind") == "spectral":
+        dims = dims[1:]
+    return int(dims[0]) if dims else None
+
+
 def _iteration_limits(params: dict[str, Any], limit: int) -> None:
     for key, value in params.items():
         if "iterations" in key and isinstance(value, int) and value > limit:
@@ -151,6 +159,14 @@ def submit_job(
             raise Problem(
                 422, str(exc), errors=[{"field": "geometry", "message": str(exc)}]
             ) from exc
+    subsets = params_json.get("subsets")
+    angles = _angle_count(dataset.shape)
+    if isinstance(subsets, int) and angles is not None and subsets > angles:
+        raise Problem(
+            422,
+            f"params.subsets: {subsets} exceeds the dataset's {angles} angles",
+            errors=[{"field": "params.subsets", "message": f"at most {angles}"}],
+        )
     if body.webhook_url is not None:
         from workers.webhooks import forbidden_target
 

@@ -679,3 +679,14 @@ def test_iteration_limit_covers_a_presets_iterations(settings: Settings, tmp_pat
         accepted = submit({"iterations": 20})
         assert accepted.status_code == 202, accepted.text
         client.post(f"/v1/jobs/{accepted.json()['id']}/cancel")
+
+
+def test_sart_subsets_beyond_the_angle_count_are_refused_at_submission(
+    client: TestClient, tmp_path: Path
+) -> None:
+    dataset_id = upload(client, write_dx(tmp_path / "a.h5", shape=(8, 1, 16))).json()["id"]
+    body = {"dataset_id": dataset_id, "algorithm": "sart", "params": {"subsets": 9}}
+    refused = assert_problem(client.post("/v1/jobs", json=body), 422, "exceeds the dataset's 8")
+    assert refused["errors"][0]["field"] == "params.subsets"
+    body["params"] = {"subsets": 8, "iterations": 1}
+    assert client.post("/v1/jobs", json=body).status_code == 202
