@@ -26,3 +26,18 @@ async def get_executor(request: Request) -> Executor:
 StoreDep = Annotated[Store, Depends(get_store)]
 StorageDep = Annotated[Storage, Depends(get_storage)]
 ExecutorDep = Annotated[Executor, Depends(get_executor)]
+
+
+async def require_json(request: Request) -> None:
+    """415 for a body that is not JSON (FastAPI would answer 422 "valid dictionary").
+
+    Dependencies run before FastAPI reports body validation errors, so this answers first.
+    """
+    from service.errors import Problem
+
+    media = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
+    if media and media != "application/json" and not media.endswith("+json"):
+        raise Problem(415, f"unsupported content type {media!r}: send application/json")
+
+
+JsonBody = Depends(require_json)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 from collections.abc import AsyncIterator
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Header, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse, StreamingResponse
 
 from service.artifact_response import ArtifactResponse
 from service.auth import Principal, Reader, Submitter
-from service.deps import ExecutorDep, StorageDep, StoreDep
+from service.deps import ExecutorDep, JsonBody, StorageDep, StoreDep
 from service.errors import Problem
 from service.jobs_service import artifact_listing, job_public, submit_job
 from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
@@ -34,7 +34,7 @@ def _owned(store: Store, job_id: str, principal: Principal) -> JobRow:
     return row
 
 
-@router.post("", status_code=202, response_model=JobPublic)
+@router.post("", status_code=202, response_model=JobPublic, dependencies=[JsonBody])
 def create_job(
     body: JobCreate,
     principal: Submitter,
@@ -178,14 +178,27 @@ def list_artifacts(
     )
 
 
+ARTIFACT_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {"content": {"application/octet-stream": {}}},
+    206: {"description": "partial content (Range)"},
+}
+
+
+# GET and HEAD registered apart, each with its own operationId (one route with both methods
+# gave the OpenAPI schema the same id twice)
 @router.api_route(
     "/{job_id}/artifacts/{name}",
-    methods=["GET", "HEAD"],
+    methods=["HEAD"],
     response_class=ArtifactResponse,
-    responses={
-        200: {"content": {"application/octet-stream": {}}},
-        206: {"description": "partial content (Range)"},
-    },
+    responses=ARTIFACT_RESPONSES,
+    operation_id="head_artifact",
+)
+@router.api_route(
+    "/{job_id}/artifacts/{name}",
+    methods=["GET"],
+    response_class=ArtifactResponse,
+    responses=ARTIFACT_RESPONSES,
+    operation_id="get_artifact",
 )
 def get_artifact(
     job_id: str, name: str, principal: Reader, store: StoreDep, storage: StorageDep

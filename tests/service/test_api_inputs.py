@@ -690,3 +690,18 @@ def test_sart_subsets_beyond_the_angle_count_are_refused_at_submission(
     assert refused["errors"][0]["field"] == "params.subsets"
     body["params"] = {"subsets": 8, "iterations": 1}
     assert client.post("/v1/jobs", json=body).status_code == 202
+
+
+def test_job_body_that_is_not_json_is_415(client: TestClient, dataset: dict[str, Any]) -> None:
+    body = json.dumps({"dataset_id": dataset["id"], "algorithm": "fbp"})
+    response = client.post("/v1/jobs", content=body, headers={"content-type": "text/plain"})
+    assert_problem(response, 415, "application/json")
+    ok = client.post("/v1/jobs", content=body, headers={"content-type": "application/json"})
+    assert ok.status_code == 202, ok.text
+
+
+def test_openapi_operation_ids_are_unique(client: TestClient) -> None:
+    schema = client.get("/openapi.json").json()
+    ids = [op["operationId"] for path in schema["paths"].values() for op in path.values()]
+    assert len(ids) == len(set(ids))
+    assert "head" in schema["paths"]["/v1/jobs/{job_id}/artifacts/{name}"]
