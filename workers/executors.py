@@ -144,7 +144,7 @@ class LocalExecutor:
             return  # still writing: leave its job to the lease check of the next start
         store = Store(self.settings.store_url)
         for job_id in inflight:
-            store.requeue(job_id, "server stopped", only_expired=False)
+            store.requeue(job_id, "server stopped", only_expired=False, refund=True)
 
 
 class CeleryExecutor:

@@ -28,6 +28,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    case,
     create_engine,
     delete,
     event,
@@ -538,16 +539,25 @@ class Store:
                 _queue_webhook(s, row)
             return row
 
-    def requeue(self, job_id: str, reason: str, only_expired: bool = True) -> bool:
-        """Put a running job whose worker died (lease expired, or known dead) back in the queue."""
+    def requeue(
+        self, job_id: str, reason: str, only_expired: bool = True, refund: bool = False
+    ) -> bool:
+        """Put a running job whose worker died (lease expired, or known dead) back in the queue.
+
+        ``refund``: the run was stopped on purpose (a graceful server stop), not lost, so it
+        does not count against ``max_attempts``; routine restarts then never fail a job.
+        """
         cond: Any = JobRow.state.in_(("running", "cancelling"))
         if only_expired:
             cond = cond & (JobRow.lease_expires < utcnow())
+        values: dict[str, Any] = {"state": "queued", "lease_owner": None, "lease_expires": None}
+        if refund:
+            values["attempts"] = case((JobRow.attempts > 0, JobRow.attempts - 1), else_=0)
         with self.session() as s:
             result = s.execute(
                 update(JobRow)
                 .where(JobRow.id == job_id, cond)
-                .values(state="queued", lease_owner=None, lease_expires=None)
+                .values(**values)
                 .execution_options(synchronize_session=False)
             )
             if result.rowcount == 1:  # type: ignore[attr-defined]

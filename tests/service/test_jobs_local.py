@@ -278,6 +278,26 @@ def test_restart_keeps_records_and_requeues(settings: Settings, tmp_path: Path) 
         )
 
 
+def test_graceful_restarts_do_not_use_up_the_attempts(settings: Settings, tmp_path: Path) -> None:
+    """Stopping the server requeues its job without counting a lost run: more restarts than
+    max_attempts used to fail a healthy job as "the worker died 3 times"."""
+    from service.main import create_app
+
+    two = settings.model_copy(update={"max_attempts": 2})
+    path = write_dx(tmp_path / "a.h5")
+    with TestClient(create_app(two)) as client:
+        with open(path, "rb") as fh:
+            ds = client.post("/v1/datasets", files={"file": ("a.h5", fh)}).json()
+        job = submit(client, ds["id"], iterations=40, seconds_per_iteration=0.1)
+        wait_state(client, job["id"], ("running",), timeout=30)
+    for _ in range(2):  # each start resumes the job, each stop requeues it
+        with TestClient(create_app(two)) as client:
+            wait_state(client, job["id"], ("running",), timeout=30)
+    with TestClient(create_app(two)) as client:
+        final = wait_state(client, job["id"], ("succeeded", "failed"), timeout=60)
+        assert final["state"] == "succeeded", final.get("error")
+
+
 def test_queue_routing_by_device_and_request(shared: Any) -> None:
     client, dataset, _ = shared
     cuda = submit(client, dataset["id"], device="cuda", iterations=1, seconds_per_iteration=0)
