@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -118,3 +118,15 @@ def install(app: FastAPI) -> None:
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s", request.url.path)
         return problem_response(500, "internal error; see the server log", request)
+
+
+def remove_or_503(remove: Callable[[], None], what: str) -> None:
+    """Run ``remove``; a storage failure is a 503 that keeps the record, so a retry can finish."""
+    try:
+        remove()
+    except OSError as exc:
+        raise Problem(
+            503,
+            f"could not delete the files of {what} ({exc.strerror or exc}); it is kept, retry "
+            "once the storage is writable",
+        ) from exc

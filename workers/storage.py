@@ -53,11 +53,13 @@ class Storage:
     def upload_path(self, upload_id: str) -> Path:
         return self.root / "uploads" / upload_id
 
-    def remove_dataset(self, dataset_id: str) -> None:
-        shutil.rmtree(self.dataset_dir(dataset_id), ignore_errors=True)
+    def remove_dataset(self, dataset_id: str, strict: bool = False) -> None:
+        """Delete a dataset's folder; ``strict`` raises OSError when that fails (else ignored)."""
+        _remove_tree(self.dataset_dir(dataset_id), strict)
 
-    def remove_job(self, job_id: str) -> None:
-        shutil.rmtree(self.job_dir(job_id), ignore_errors=True)
+    def remove_job(self, job_id: str, strict: bool = False) -> None:
+        """Delete a job's folder; ``strict`` raises OSError when that fails (else ignored)."""
+        _remove_tree(self.job_dir(job_id), strict)
 
     def artifacts(self, job_id: str) -> list[dict[str, Any]]:
         """Finished artifacts of a job (temporary ``.part`` files and hidden names are never listed)."""
@@ -100,3 +102,13 @@ class Storage:
             return None
         path = self.job_dir(job_id) / name
         return path if path.is_file() else None
+
+
+def _remove_tree(folder: Path, strict: bool) -> None:
+    if not strict:
+        shutil.rmtree(folder, ignore_errors=True)
+        return
+    try:
+        shutil.rmtree(folder)
+    except FileNotFoundError:
+        pass  # already gone: what was asked for

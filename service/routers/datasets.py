@@ -15,7 +15,7 @@ from service.datasets_service import (
     resolve_registration,
 )
 from service.deps import StorageDep, StoreDep
-from service.errors import Problem, validation_errors
+from service.errors import Problem, remove_or_503, validation_errors
 from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import DatasetList, DatasetPublic, DatasetRegister
 from service.settings import SettingsDep
@@ -166,7 +166,7 @@ def delete_dataset(
             409,
             f"dataset {dataset_id} is used by {active} queued or running job(s); cancel them first",
         )
-    store.delete_dataset(dataset_id)
     if not row.registered:  # type: ignore[attr-defined]
-        storage.remove_dataset(dataset_id)
+        remove_or_503(lambda: storage.remove_dataset(dataset_id, strict=True), dataset_id)
+    store.delete_dataset(dataset_id)  # only once its files are gone: a record is never orphaned
     return Response(status_code=204)

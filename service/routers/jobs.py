@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse, StreamingResponse
 from service.artifact_response import ArtifactResponse
 from service.auth import Principal, Reader, Submitter
 from service.deps import ExecutorDep, JsonBody, StorageDep, StoreDep
-from service.errors import Problem
+from service.errors import Problem, remove_or_503
 from service.jobs_service import artifact_listing, job_public, submit_job
 from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import ArtifactList, ArtifactPublic, JobCreate, JobList, JobPublic
@@ -111,8 +111,8 @@ def delete_job(job_id: str, principal: Submitter, store: StoreDep, storage: Stor
                 409,
                 f"job {job_id} is {row.state}; it was asked to cancel, delete it once it has stopped",
             )
-    store.delete_job(job_id)
-    storage.remove_job(job_id)
+    remove_or_503(lambda: storage.remove_job(job_id, strict=True), job_id)
+    store.delete_job(job_id)  # only once its files are gone: a record is never orphaned
     return Response(status_code=204)
 
 

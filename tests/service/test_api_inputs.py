@@ -705,3 +705,26 @@ def test_openapi_operation_ids_are_unique(client: TestClient) -> None:
     ids = [op["operationId"] for path in schema["paths"].values() for op in path.values()]
     assert len(ids) == len(set(ids))
     assert "head" in schema["paths"]["/v1/jobs/{job_id}/artifacts/{name}"]
+
+
+def test_delete_on_failing_storage_is_503_and_keeps_the_record(
+    client: TestClient, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+
+    import workers.storage
+
+    dataset_id = upload(client, write_dx(tmp_path / "d.h5")).json()["id"]
+    real_rmtree = shutil.rmtree
+
+    def read_only(path: Any, *args: Any, **kwargs: Any) -> None:
+        if not kwargs.get("ignore_errors"):
+            raise PermissionError(13, "Read-only file system")
+        real_rmtree(path, *args, **kwargs)
+
+    monkeypatch.setattr(workers.storage.shutil, "rmtree", read_only)
+    assert_problem(client.delete(f"/v1/datasets/{dataset_id}"), 503, "Read-only file system")
+    assert client.get(f"/v1/datasets/{dataset_id}").status_code == 200  # kept: a retry can finish
+    monkeypatch.setattr(workers.storage.shutil, "rmtree", real_rmtree)
+    assert client.delete(f"/v1/datasets/{dataset_id}").status_code == 204
+    assert client.get(f"/v1/datasets/{dataset_id}").status_code == 404
