@@ -1,5 +1,6 @@
 """The supervisor thread of the API process: requeues jobs of dead workers, resends after a broker
-restart, delivers webhooks a dead worker left owed, and prunes expired artifacts (retention)."""
+restart, delivers webhooks a dead worker left owed, prunes expired artifacts (retention) and
+abandoned upload folders."""
 
 from __future__ import annotations
 
@@ -32,6 +33,29 @@ def prune_expired(store: Store, storage: Storage) -> int:
     return pruned
 
 
+ORPHAN_UPLOAD_AGE_S = 3600.0  # an upload folder untouched this long, with no record, is dead
+
+
+def prune_orphan_uploads(store: Store, storage: Storage, older_than_s: float) -> int:
+    """Remove dataset folders that no record names and nothing has written to for a while: what
+    an upload leaves when the server is killed mid-stream (its ``.upload.part``)."""
+    removed = 0
+    root = storage.root / "datasets"
+    cutoff = time.time() - older_than_s
+    for folder in sorted(root.iterdir()) if root.is_dir() else []:
+        if not folder.is_dir() or store.get_dataset(folder.name) is not None:
+            continue
+        try:
+            newest = max([folder.stat().st_mtime, *(p.stat().st_mtime for p in folder.iterdir())])
+        except OSError:
+            continue  # removed meanwhile, or unreadable: look again next time
+        if newest < cutoff and store.get_dataset(folder.name) is None:
+            storage.remove_dataset(folder.name)
+            log.info("removed the abandoned upload folder %s", folder.name)
+            removed += 1
+    return removed
+
+
 def recover_on_start(store: Store, executor: Executor) -> int:
     """After a restart of a local deployment: queue again the jobs whose worker is gone.
 
@@ -60,7 +84,7 @@ class Supervisor(threading.Thread):
         self.stopped = threading.Event()
         self.interval = max(0.5, min(5.0, settings.lease_seconds / 3))
         self._epoch: str | None = None
-        self._last_prune = 0.0
+        self._last_prune = -float("inf")  # the first tick prunes
         self._webhooks: threading.Thread | None = None
 
     def run(self) -> None:
@@ -92,12 +116,11 @@ class Supervisor(threading.Thread):
                 self.executor.submit(row.id, row.queue)
         self._check_broker()
         self._resend_webhooks()
-        if (
-            self.settings.retention_days > 0
-            and time.monotonic() - self._last_prune > self.settings.prune_interval_s
-        ):
+        if time.monotonic() - self._last_prune > self.settings.prune_interval_s:
             self._last_prune = time.monotonic()
-            prune_expired(self.store, self.storage)
+            if self.settings.retention_days > 0:
+                prune_expired(self.store, self.storage)
+            prune_orphan_uploads(self.store, self.storage, ORPHAN_UPLOAD_AGE_S)
 
     def _check_broker(self) -> None:
         try:

@@ -403,3 +403,33 @@ def test_server_file_parameters_stay_inside_the_allowed_roots(settings: Settings
     closed = settings.model_copy(update={"allowed_roots": []})
     with pytest.raises(Problem, match="reading server files is disabled"):
         _check_server_paths({"library": str(inside)}, closed)
+
+
+def test_abandoned_upload_folders_are_pruned(
+    client: TestClient, dataset: dict[str, Any], settings: Settings
+) -> None:
+    """A server killed mid-upload leaves datasets/<id>/.upload.part with no record."""
+    import os
+    import time
+
+    from workers.storage import Storage
+    from workers.store import Store
+    from workers.supervisor import prune_orphan_uploads
+
+    storage, store = Storage(settings.data_dir), Store(settings.store_url)
+    orphan = storage.dataset_dir("ds_orphan")
+    orphan.mkdir(parents=True)
+    (orphan / ".upload.part").write_bytes(b"\x89HDF half")
+    fresh = storage.dataset_dir("ds_uploading")  # an upload still streaming: left alone
+    fresh.mkdir(parents=True)
+    (fresh / ".upload.part").write_bytes(b"\x89HDF")
+    old = time.time() - 7200
+    os.utime(orphan / ".upload.part", (old, old))
+    os.utime(orphan, (old, old))
+    assert prune_orphan_uploads(store, storage, older_than_s=3600) == 1
+    assert not orphan.exists() and fresh.exists()
+    # a stored dataset is never touched, however old
+    kept = storage.dataset_dir(dataset["id"])
+    for path in [kept, *kept.iterdir()]:
+        os.utime(path, (old, old))
+    assert prune_orphan_uploads(store, storage, older_than_s=3600) == 0 and kept.exists()
