@@ -214,6 +214,15 @@ def submit_job(
         if existing is None:
             raise
         return _replay(existing, body, entry.name, params_json, idempotency_key or ""), False
+    if store.get_dataset(dataset.id) is None:
+        # deleted between the check above and now (a DELETE that counted no active job yet):
+        # withdraw the job rather than queue one that can only fail
+        store.delete_job(row.id)
+        raise Problem(
+            422,
+            f"dataset {dataset.id} was deleted while the job was being submitted",
+            errors=[{"field": "dataset_id", "message": "deleted"}],
+        )
     if slabs:
         children = []
         for lo, hi in slabs:
