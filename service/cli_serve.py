@@ -51,6 +51,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"tomoseg serve: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    problem = _cannot_listen(settings.host, settings.port)
+    if problem:
+        print(
+            f"tomoseg serve: cannot listen on {settings.host}:{settings.port}: {problem}",
+            file=sys.stderr,
+        )
+        return EXIT_FAILURE
     mode = (
         f"Celery via {settings.broker_url}"
         if settings.broker_url
@@ -60,14 +67,36 @@ def cmd_serve(args: argparse.Namespace) -> int:
         f"tomoseg serve on http://{settings.host}:{settings.port} ({mode}), data in {settings.data_dir.resolve()}",
         flush=True,
     )
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=args.log_level,
-        access_log=args.log_level == "debug",
-    )
+    try:
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level=args.log_level,
+            access_log=args.log_level == "debug",
+        )
+    except SystemExit as exc:  # uvicorn exits 3 when it cannot start: one of our codes instead
+        return EXIT_OK if exc.code in (None, 0) else EXIT_FAILURE
     return EXIT_OK
+
+
+def _cannot_listen(host: str, port: int) -> str | None:
+    """Why ``host:port`` cannot be bound now (e.g. address in use), or None; checked before the
+    banner so that it never announces a server that does not start."""
+    import socket
+
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except OSError as exc:
+        return str(exc)
+    family, kind, proto, _, address = infos[0]
+    with socket.socket(family, kind, proto) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn binds
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            return exc.strerror or str(exc)
+    return None
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
@@ -255,7 +284,12 @@ def register(subparsers: Any) -> None:
     serve.add_argument(
         "--workers", dest="local_workers", type=int, default=None, help="local worker processes"
     )
-    serve.add_argument("--log-level", default="info")
+    serve.add_argument(
+        "--log-level",
+        default="info",
+        choices=["critical", "error", "warning", "info", "debug"],
+        help="uvicorn log level; debug also logs every request (default info)",
+    )
     serve.set_defaults(func=cmd_serve)
 
     worker = subparsers.add_parser("worker", help="run a Celery worker (queues cpu, gpu)")
@@ -265,13 +299,36 @@ def register(subparsers: Any) -> None:
         default=None,
         help="redis://... (default $TOMOSEG_BROKER_URL)",
     )
-    worker.add_argument("--data-dir", dest="data_dir", type=Path, default=None)
-    worker.add_argument("--database", dest="database_url", default=None)
-    worker.add_argument("--queues", default="cpu,gpu")
-    worker.add_argument("--concurrency", type=int, default=1)
-    worker.add_argument("--pool", default="prefork", choices=["prefork", "solo", "threads"])
+    worker.add_argument(
+        "--data-dir",
+        dest="data_dir",
+        type=Path,
+        default=None,
+        help="the API's data dir, the same path on every machine (default $TOMOSEG_DATA_DIR)",
+    )
+    worker.add_argument(
+        "--database",
+        dest="database_url",
+        default=None,
+        help="the API's job store URL (default $TOMOSEG_DATABASE_URL)",
+    )
+    worker.add_argument(
+        "--queues", default="cpu,gpu", help="comma-separated queues to consume (default cpu,gpu)"
+    )
+    worker.add_argument("--concurrency", type=int, default=1, help="jobs run at once (default 1)")
+    worker.add_argument(
+        "--pool",
+        default="prefork",
+        choices=["prefork", "solo", "threads"],
+        help="Celery pool (default prefork)",
+    )
     worker.add_argument("--name", default=None, help="node name, e.g. cpu1@%%h")
-    worker.add_argument("--log-level", default="info")
+    worker.add_argument(
+        "--log-level",
+        default="info",
+        choices=["critical", "error", "warning", "info", "debug"],
+        help="Celery log level (default info)",
+    )
     worker.set_defaults(func=cmd_worker)
 
     submit = subparsers.add_parser(

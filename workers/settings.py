@@ -30,7 +30,7 @@ class Settings(BaseSettings):
 
     environment: Literal["development", "production"] = "development"
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(default=8000, ge=1, le=65535)
     data_dir: Path = Path("data")
     # SQLAlchemy URL of the job store; None = a SQLite file under data_dir.
     database_url: str | None = None

@@ -121,3 +121,25 @@ def test_wait_rides_out_a_server_restart() -> None:
     with Client("http://api", transport=httpx.MockTransport(refuse)) as client:
         with pytest.raises(httpx.ConnectError):  # gone for longer than reconnect_s
             client.wait("job_1", poll=0.0, reconnect_s=0.0)
+
+
+def test_serve_port_out_of_range_is_2_and_a_taken_port_is_1_before_any_banner(
+    monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture
+) -> None:
+    import socket
+
+    monkeypatch.chdir(tmp_path)
+    for port in ("99999", "0"):
+        args = build_parser().parse_args(["serve", "--port", port, "--data-dir", str(tmp_path)])
+        assert args.func(args) == 2
+        assert "TOMOSEG_PORT" in capsys.readouterr().err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        args = build_parser().parse_args(
+            ["serve", "--port", str(port), "--data-dir", str(tmp_path)]
+        )
+        assert args.func(args) == 1
+    out, err = capsys.readouterr()
+    assert "tomoseg serve on" not in out and f"cannot listen on 127.0.0.1:{port}" in err
