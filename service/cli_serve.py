@@ -150,6 +150,8 @@ def _submit_input_error(args: argparse.Namespace) -> str | None:
         return f"--server {args.server!r} must be an http:// or https:// URL with a host"
     if args.output and Path(args.output).exists() and not Path(args.output).is_dir():
         return f"-o {args.output} exists and is not a folder"
+    if args.output and not args.wait:
+        return "-o downloads the artifacts once the job is done: it needs --wait"
     return None
 
 
@@ -240,7 +242,15 @@ def cmd_submit(args: argparse.Namespace) -> int:
 def _wait_with_bar(client: Any, job_id: str) -> dict[str, Any]:
     from tqdm import tqdm
 
-    with tqdm(total=100, unit="%", desc=job_id, file=sys.stderr, leave=True) as bar:
+    # no bar when stderr is not a terminal (a log file, a pipe), as for reconstruct
+    with tqdm(
+        total=100,
+        unit="%",
+        desc=job_id,
+        file=sys.stderr,
+        leave=True,
+        disable=not sys.stderr.isatty(),
+    ) as bar:
 
         def update(job: dict[str, Any]) -> None:
             progress = job.get("progress") or {}

@@ -76,6 +76,7 @@ def test_submit_bad_input_is_one_line_exit_2(tmp_path, capsys: pytest.CaptureFix
         ([str(existing), "--server", "not-a-url"], "must be an http"),
         ([str(existing), "-o", str(existing)], "is not a folder"),
         ([str(existing), "--server", "http://"], "with a host"),
+        ([str(existing), "-o", str(tmp_path / "out")], "it needs --wait"),
     ]
     for argv, needle in cases:
         assert cmd_submit(_submit_args(tmp_path, *argv)) == 2
