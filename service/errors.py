@@ -12,6 +12,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 PROBLEM = "application/problem+json"
+TUS_PREFIX, TUS_RESUMABLE = "/v1/uploads", "1.0.0"
 log = logging.getLogger(__name__)
 
 TITLES = {
@@ -60,6 +61,9 @@ def problem_response(
     }
     if request is not None:
         body["instance"] = request.url.path
+        if request.url.path.startswith(TUS_PREFIX) and request.method != "OPTIONS":
+            # tus 1.0: every response but OPTIONS carries Tus-Resumable, errors included
+            headers = {"Tus-Resumable": TUS_RESUMABLE, **(headers or {})}
     body.update(extra)
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
 

@@ -18,14 +18,14 @@ from starlette.requests import ClientDisconnect
 from service.auth import Submitter
 from service.datasets_service import finalize_dataset, new_dataset_dir, parse_geometry_field
 from service.deps import StorageDep, StoreDep
-from service.errors import Problem
+from service.errors import TUS_RESUMABLE, Problem
 from service.settings import SettingsDep
 from service.uploads import stored_name
 from workers.storage import Storage
 from workers.store import new_id
 
 router = APIRouter(prefix="/v1/uploads", tags=["uploads"])
-TUS_VERSION = "1.0.0"
+TUS_VERSION = TUS_RESUMABLE  # service.errors adds it to error answers too
 
 
 def _tus_headers(settings: Any) -> dict[str, str]:
@@ -72,7 +72,7 @@ def _parse_metadata(header: str) -> dict[str, str]:
     for item in filter(None, (p.strip() for p in header.split(","))):
         key, _, value = item.partition(" ")
         try:
-            out[key] = base64.b64decode(value).decode() if value else ""
+            out[key] = base64.b64decode(value, validate=True).decode() if value else ""
         except ValueError:
             raise Problem(400, f"Upload-Metadata value of {key!r} is not base64") from None
     return out

@@ -198,10 +198,17 @@ def test_tus_bad_final_file_is_422_and_not_stored(client: TestClient, settings: 
         ),
     )
     assert last.status_code == 415
+    assert last.headers["tus-resumable"] == "1.0.0"  # on error answers too (tus 1.0)
     assert client.get("/v1/datasets").json()["items"] == []
     assert list((settings.data_dir / "datasets").iterdir()) == []
     empty = client.post("/v1/uploads", headers=dict(TUS, **{"Upload-Length": "0"}))
     assert empty.status_code == 422 and "empty" in empty.json()["detail"]  # as multipart and raw
+    bad_meta = client.post(
+        "/v1/uploads",
+        headers=dict(TUS, **{"Upload-Length": "10", "Upload-Metadata": "filename !!notbase64!!"}),
+    )
+    assert bad_meta.status_code == 400 and "not base64" in bad_meta.json()["detail"]
+    assert bad_meta.headers["tus-resumable"] == "1.0.0"
 
 
 def test_retention_prunes_expired_artifacts(
