@@ -87,6 +87,11 @@ def test_spectral_job_classifies_and_alarms_on_peroxide(calibration_file, tmp_pa
     assert [r["extrapolated"] for r in doc["regions"]] == [False, False]
     for name in ("segmentation.h5", "volume.h5", "material_maps.h5", "convergence.json"):
         assert (out / name).exists()
+    import h5py
+
+    with h5py.File(out / "segmentation.h5") as f:  # the same provenance as dalm and shape3d
+        assert f.attrs["algorithm"] == "spectral" and "geometry" in f.attrs
+        assert json.loads(f.attrs["params"])["threshold"] == params.threshold
     # same input, same output (timings aside)
     again = run(JobContext(dataset_path=data, outdir=tmp_path / "again"), params)
     doc2 = json.loads((tmp_path / "again" / "classification.json").read_text())

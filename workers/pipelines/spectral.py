@@ -299,6 +299,11 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         np.minimum(labels, 255),
         np.asarray(attenuations, dtype=np.float32),
         geometry_json=dataset.geometry_json,
+        extra_attrs={
+            "algorithm": "spectral",
+            "algorithm_version": VERSION,
+            "params": params.model_dump(mode="json", by_alias=True),
+        },
     )
     if params.maps:
         import h5py
