@@ -362,7 +362,7 @@ def fit_siren(
                 result.stopped_early, result.iterations = True, it
                 break
             continue
-        record = {"iteration": float(it)} | {k: v / window for k, v in totals.items()}
+        record: dict[str, float] = {"iteration": it} | {k: v / window for k, v in totals.items()}
         record["residual"] = math.sqrt(record["data"])
         record["seconds"] = time.perf_counter() - start
         records.append(record)

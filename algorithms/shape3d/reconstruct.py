@@ -420,7 +420,7 @@ def reconstruct_shape(
             )
         last_proj = out.projections.detach()
         rec = {
-            "iteration": float(it),
+            "iteration": it,
             "residual": residual,
             "objective": float(loss.detach()),
             "data": float(data_term.detach()),
