@@ -228,7 +228,7 @@ def main(args: argparse.Namespace) -> int:
         return _fail(f"bad parameter for {entry.name}: {_validation_message(exc)}")
     except ValueError as exc:
         return _fail(str(exc))
-    if getattr(params, "device", "cpu") == "cuda":
+    if getattr(params, "device", "cpu") == "cuda" and entry.uses_device:  # dalm ignores it
         from algorithms.operators.base import resolve_device
 
         try:

@@ -145,6 +145,21 @@ def test_impossible_geometry_exits_2(dataset: Path, tmp_path: Path, capsys) -> N
     assert code == 2 and "outside the 24-pixel detector" in err and len(err.splitlines()) == 1
 
 
+def test_device_cuda_is_ignored_by_algorithms_that_do_not_use_it(
+    dataset: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has CUDA: nothing to refuse")
+    monkeypatch.setattr("workers.catalog.load_pipeline", lambda entry: lambda ctx, params: {})
+    dalm = ["reconstruct", str(dataset), "-a", "dalm", "--device", "cuda", "-o", str(tmp_path)]
+    assert _run(dalm, capsys)[0] == 0  # DALM runs on the CPU whatever device says (docs/dalm.md)
+    sirt = ["reconstruct", str(dataset), "-a", "sirt", "--device", "cuda", "-o", str(tmp_path)]
+    code, _, err = _run(sirt, capsys)
+    assert code == 2 and "cuda" in err.lower()
+
+
 def test_failure_exits_1(dataset: Path, tmp_path: Path, capsys, monkeypatch) -> None:
     def boom(ctx, params):
         raise RuntimeError("disk on fire")
