@@ -6,7 +6,7 @@ import os
 
 from fastapi.responses import FileResponse
 from starlette.datastructures import Headers
-from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable
+from starlette.responses import MalformedRangeHeader, RangeNotSatisfiable, Response
 from starlette.types import Receive, Scope, Send
 
 from service.errors import problem_response
@@ -21,6 +21,12 @@ class ArtifactResponse(FileResponse):
     """
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if_none_match = Headers(scope=scope).get("if-none-match")
+        if if_none_match is not None and self._matches(if_none_match):
+            # RFC 9110 §13.1.2: the copy the client holds is current; no body
+            not_modified = Response(status_code=304, headers={"etag": self.headers["etag"]})
+            await not_modified(scope, receive, send)
+            return
         http_range = Headers(scope=scope).get("range")
         if http_range is not None:
             size = os.stat(self.path).st_size
@@ -39,3 +45,10 @@ class ArtifactResponse(FileResponse):
                 await response(scope, receive, send)
                 return
         await super().__call__(scope, receive, send)
+
+    def _matches(self, if_none_match: str) -> bool:
+        """Whether If-None-Match names this file's current ETag (weak comparison, or ``*``)."""
+        self.set_stat_headers(os.stat(self.path))
+        etag = self.headers.get("etag", "")
+        tags = [t.strip().removeprefix("W/") for t in if_none_match.split(",")]
+        return bool(etag) and (if_none_match.strip() == "*" or etag.removeprefix("W/") in tags)

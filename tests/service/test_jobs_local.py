@@ -100,6 +100,11 @@ def test_job_runs_and_serves_artifacts_with_range(shared: Any) -> None:
     assert beyond.headers["content-type"].startswith("application/problem+json")
     assert beyond.json()["status"] == 416
     assert client.get(f"/v1/jobs/{job['id']}/artifacts/..%2Fx").status_code == 404
+    etag = full.headers["etag"]  # a client holding the current copy gets 304, no body
+    cached = client.get(arts["result.bin"]["href"], headers={"If-None-Match": etag})
+    assert cached.status_code == 304 and cached.content == b"" and cached.headers["etag"] == etag
+    stale = client.get(arts["result.bin"]["href"], headers={"If-None-Match": '"other"'})
+    assert stale.status_code == 200 and stale.content == full.content
     # Delete removes the record and the files.
     assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
     assert client.get(f"/v1/jobs/{job['id']}").status_code == 404
