@@ -109,4 +109,7 @@ def _merged_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
     iterations = [int(s["iterations"]) for s in summaries if isinstance(s.get("iterations"), int)]
     if iterations:
         merged["iterations"] = max(iterations)
+    # each slab's warnings once (they mostly repeat the dataset's), in slab order
+    notes = [note for s in summaries for note in (s.get("warnings") or [])]
+    merged["warnings"] = list(dict.fromkeys(notes))
     return merged
