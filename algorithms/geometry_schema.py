@@ -6,7 +6,16 @@ import math
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    PositiveFloat,
+    Tag,
+    field_validator,
+    model_validator,
+)
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
 from algorithms.io.gltf import metres_per_unit  # numpy only; trimesh is imported when writing
@@ -71,6 +80,19 @@ class VolumeSpec(BaseModel):
         return VolumeGrid(shape=tuple(self.shape), voxel_size=tuple(sizes))
 
 
+def _detector_kind(value: Any) -> str:
+    """Which detector model validates ``value``: a 3D one has rows or cols, a 2D one a count.
+
+    Picking one (rather than trying both) makes a mistake in a 3D detector name its own fields,
+    not the 2D model's ("count: Field required").
+    """
+    if isinstance(value, Detector3D):
+        return "3d"
+    if isinstance(value, dict) and ("rows" in value or "cols" in value):
+        return "3d"
+    return "2d"
+
+
 class GeometrySpec(BaseModel):
     """Geometry JSON version 1 (contract §1). ``to_geometry()`` gives the frozen domain object."""
 
@@ -78,7 +100,10 @@ class GeometrySpec(BaseModel):
     version: Literal[1] = 1
     type: Literal["parallel2d", "fan2d", "parallel3d", "cone3d"]
     angles_deg: list[float] | AngleRange
-    detector: Detector2D | Detector3D
+    detector: Annotated[
+        Annotated[Detector2D, Tag("2d")] | Annotated[Detector3D, Tag("3d")],
+        Discriminator(_detector_kind),
+    ]
     center_offset: float | Literal["auto"] = 0.0
     source_origin: PositiveFloat | None = None
     origin_detector: Annotated[float, Field(ge=0)] | None = None

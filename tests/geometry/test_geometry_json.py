@@ -233,3 +233,12 @@ def test_impossible_geometry_json_is_a_validation_error(
         if "center_offset" in change
         else spec | {"source_origin": 300}
     )
+
+
+def test_a_bad_3d_detector_names_its_own_field() -> None:
+    """The detector model is chosen by its keys, so errors do not list the 2D model's fields."""
+    spec = {"type": "parallel3d", "angles_deg": [0.0, 1.0]}
+    with pytest.raises(ValidationError) as info:
+        parse_geometry(spec | {"detector": {"rows": 4, "cols": 8, "offset": [2, 0]}})
+    text = str(info.value)
+    assert "offset" in text and "count" not in text
