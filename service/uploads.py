@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import logging
 import queue
 import re
 import threading
+from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -145,6 +147,32 @@ def check_declared_length(request: Request, limit: int) -> None:
         raise Problem(413, f"upload of {declared} bytes exceeds the limit of {limit} bytes")
 
 
+UPLOAD_IDLE_TIMEOUT_S = 300.0  # a body that sends nothing for this long is given up (408)
+
+
+async def body_chunks(request: Request) -> AsyncIterator[bytes]:
+    """``request.stream()`` with a bound on the silence between chunks (the app's setting
+    ``upload_idle_timeout_s``): a stalled client (or a slow-loris one) would otherwise hold its
+    connection and upload thread for ever."""
+    app = getattr(request, "scope", {}).get("app")  # duck-typed requests in tests have none
+    settings = getattr(getattr(app, "state", None), "settings", None)
+    idle_timeout_s = float(getattr(settings, "upload_idle_timeout_s", UPLOAD_IDLE_TIMEOUT_S))
+    chunks = request.stream().__aiter__()
+    while True:
+        try:
+            chunk = await asyncio.wait_for(chunks.__anext__(), timeout=idle_timeout_s)
+        except StopAsyncIteration:
+            return
+        except TimeoutError:
+            raise Problem(
+                408,
+                f"the upload sent nothing for {idle_timeout_s:g} s; it was given up (a tus "
+                "upload can be resumed)",
+                headers={"Connection": "close"},
+            ) from None
+        yield chunk
+
+
 def _disconnected() -> Problem:
     """The client went away mid-body: an ordinary end of a request (no traceback in the log);
     the caller removes what was stored."""
@@ -156,7 +184,7 @@ async def receive_raw(request: Request, target: Path, limit: int) -> Received:
     """The request body is the file."""
     guard, writer = _SizeGuard(limit), _Writer(target)
     try:
-        async for chunk in request.stream():
+        async for chunk in body_chunks(request):
             guard.add(len(chunk))
             await writer.put(chunk)
     except ClientDisconnect:
@@ -262,7 +290,7 @@ async def receive_multipart(
         },
     )
     try:
-        async for chunk in request.stream():
+        async for chunk in body_chunks(request):
             parser.write(chunk)
             for piece in pending:
                 await writer.put(piece)

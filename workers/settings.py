@@ -45,6 +45,8 @@ class Settings(BaseSettings):
     max_upload_bytes: int = Field(default=8 * 1024**3, ge=1)
     # Any other request body (job and registration JSON): read whole, so kept small.
     max_json_bytes: int = Field(default=8 * 1024**2, ge=1024)
+    # An upload body that sends nothing for this long is answered 408 and dropped.
+    upload_idle_timeout_s: float = Field(default=300.0, gt=0)
     max_array_elements: int = Field(default=2 * 1024**3, ge=1)
     max_dimension: int = Field(default=65_536, ge=1)
     max_iterations: int = Field(default=100_000, ge=1)

@@ -20,7 +20,7 @@ from service.datasets_service import finalize_dataset, new_dataset_dir, parse_ge
 from service.deps import StorageDep, StoreDep
 from service.errors import TUS_RESUMABLE, Problem
 from service.settings import SettingsDep
-from service.uploads import stored_name
+from service.uploads import body_chunks, stored_name
 from workers.storage import Storage
 from workers.store import new_id
 
@@ -173,7 +173,7 @@ async def tus_patch(
     length = int(meta["length"])
     try:
         with open(path, "ab") as out:
-            async for chunk in request.stream():
+            async for chunk in body_chunks(request):
                 if current + len(chunk) > length:
                     raise Problem(413, f"the body runs past Upload-Length {length}")
                 out.write(chunk)

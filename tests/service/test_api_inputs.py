@@ -728,3 +728,33 @@ def test_delete_on_failing_storage_is_503_and_keeps_the_record(
     monkeypatch.setattr(workers.storage.shutil, "rmtree", real_rmtree)
     assert client.delete(f"/v1/datasets/{dataset_id}").status_code == 204
     assert client.get(f"/v1/datasets/{dataset_id}").status_code == 404
+
+
+def test_a_stalled_upload_body_is_given_up_with_408() -> None:
+    import asyncio
+    from types import SimpleNamespace
+
+    from starlette.requests import Request
+
+    from service.errors import Problem
+    from service.uploads import body_chunks
+
+    sent: list[dict[str, Any]] = [{"type": "http.request", "body": b"abc", "more_body": True}]
+
+    async def receive() -> dict[str, Any]:
+        if sent:
+            return sent.pop()
+        await asyncio.sleep(3600)  # the client stalls
+        raise AssertionError("unreachable")
+
+    app = SimpleNamespace(
+        state=SimpleNamespace(settings=SimpleNamespace(upload_idle_timeout_s=0.2))
+    )
+    request = Request({"type": "http", "method": "POST", "headers": [], "app": app}, receive)
+
+    async def read() -> list[bytes]:
+        return [chunk async for chunk in body_chunks(request)]
+
+    with pytest.raises(Problem) as info:
+        asyncio.run(read())
+    assert info.value.status == 408 and "sent nothing for 0.2 s" in info.value.detail
