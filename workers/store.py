@@ -550,7 +550,13 @@ class Store:
         cond: Any = JobRow.state.in_(("running", "cancelling"))
         if only_expired:
             cond = cond & (JobRow.lease_expires < utcnow())
-        values: dict[str, Any] = {"state": "queued", "lease_owner": None, "lease_expires": None}
+        values: dict[str, Any] = {
+            "state": "queued",
+            "lease_owner": None,
+            "lease_expires": None,
+            # the abandoned run's progress would read as if the job were still at it
+            "progress": {"fraction": 0.0, "stage": "queued", "message": reason},
+        }
         if refund:
             values["attempts"] = case((JobRow.attempts > 0, JobRow.attempts - 1), else_=0)
         with self.session() as s:
