@@ -184,22 +184,20 @@ ARTIFACT_RESPONSES: dict[int | str, dict[str, Any]] = {
 }
 
 
-# GET and HEAD registered apart, each with its own operationId (one route with both methods
-# gave the OpenAPI schema the same id twice)
-@router.api_route(
-    "/{job_id}/artifacts/{name}",
-    methods=["HEAD"],
-    response_class=ArtifactResponse,
-    responses=ARTIFACT_RESPONSES,
-    operation_id="head_artifact",
-)
-@router.api_route(
-    "/{job_id}/artifacts/{name}",
-    methods=["GET"],
-    response_class=ArtifactResponse,
-    responses=ARTIFACT_RESPONSES,
-    operation_id="get_artifact",
-)
+def _artifact_route(method: str) -> Any:
+    # GET and HEAD registered apart, each with its own operationId (one route with both methods
+    # gave the OpenAPI schema the same id twice)
+    return router.api_route(
+        "/{job_id}/artifacts/{name}",
+        methods=[method],
+        response_class=ArtifactResponse,
+        responses=ARTIFACT_RESPONSES,
+        operation_id=f"{method.lower()}_artifact",
+    )
+
+
+@_artifact_route("HEAD")
+@_artifact_route("GET")
 def get_artifact(
     job_id: str, name: str, principal: Reader, store: StoreDep, storage: StorageDep
 ) -> ArtifactResponse:
