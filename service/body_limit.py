@@ -2,18 +2,22 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-# Bodies the upload routes stream to disk under max_upload_bytes themselves.
+# Bodies the upload routes stream to disk under max_upload_bytes themselves: only these routes
+# may take them (a JSON route given such a content type would still read it whole first).
 STREAMED_TYPES = (
     "multipart/form-data",
     "application/octet-stream",
     "application/x-hdf5",
     "application/offset+octet-stream",
 )
+UPLOAD_ROUTES = (("POST", "/v1/datasets"), ("PATCH", "/v1/uploads/"))
+TUS_PREFIX = "/v1/uploads"
 
 
 def _content_type(scope: Scope) -> str:
@@ -41,42 +45,60 @@ class BodyLimit:
     The body is read here, at most ``limit`` bytes, and replayed to the app.
     """
 
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app, self.limit = app, limit
+    def __init__(self, app: ASGIApp, limit: int, idle_timeout_s: float = 300.0) -> None:
+        self.app, self.limit, self.idle_timeout_s = app, limit, idle_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or _content_type(scope) in STREAMED_TYPES:
+        if scope["type"] != "http" or _is_upload(scope):
             await self.app(scope, receive, send)
             return
         declared = _declared_length(scope)
         if declared is not None and declared > self.limit:
-            await self._too_large(scope, send)
+            await self._answer(
+                scope,
+                send,
+                413,
+                f"request body larger than {self.limit} bytes "
+                "(uploads: multipart, application/octet-stream or tus)",
+            )
             return
         chunks: list[bytes] = []
         size = 0
         while True:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), timeout=self.idle_timeout_s)
+            except TimeoutError:  # a client that stalls mid-body must not hold the connection
+                await self._answer(
+                    scope, send, 408, f"the request body sent nothing for {self.idle_timeout_s:g} s"
+                )
+                return
             if message["type"] != "http.request":  # a disconnect: let the app see it
                 await self.app(scope, _replay(chunks, message, receive), send)
                 return
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.limit:
-                await self._too_large(scope, send)
+                await self._answer(
+                    scope,
+                    send,
+                    413,
+                    f"request body larger than {self.limit} "
+                    "bytes (uploads: multipart, application/octet-stream or tus)",
+                )
                 return
             chunks.append(chunk)
             if not message.get("more_body", False):
                 break
         await self.app(scope, _replay(chunks, None, receive), send)
 
-    async def _too_large(self, scope: Scope, send: Send) -> None:
+    async def _answer(self, scope: Scope, send: Send, status: int, detail: str) -> None:
+        title = {413: "Content Too Large", 408: "Request Timeout"}[status]
         body = json.dumps(
             {
                 "type": "about:blank",
-                "title": "Content Too Large",
-                "status": 413,
-                "detail": f"request body larger than {self.limit} bytes (uploads: multipart, "
-                "application/octet-stream or tus)",
+                "title": title,
+                "status": status,
+                "detail": detail,
                 "instance": scope.get("path", ""),
             }
         ).encode()
@@ -85,8 +107,21 @@ class BodyLimit:
             (b"content-length", str(len(body)).encode()),
             (b"connection", b"close"),
         ]
-        await send({"type": "http.response.start", "status": 413, "headers": headers})
+        if str(scope.get("path", "")).startswith(TUS_PREFIX):
+            headers.append((b"tus-resumable", b"1.0.0"))  # on every tus answer, errors too
+        await send({"type": "http.response.start", "status": status, "headers": headers})
         await send({"type": "http.response.body", "body": body})
+
+
+def _is_upload(scope: Scope) -> bool:
+    """A streamed upload body on a route that streams it to disk itself."""
+    if _content_type(scope) not in STREAMED_TYPES:
+        return False
+    method, path = scope.get("method", ""), str(scope.get("path", "")).rstrip("/")
+    return any(
+        method == m and (path == p.rstrip("/") or (p.endswith("/") and path.startswith(p)))
+        for m, p in UPLOAD_ROUTES
+    )
 
 
 def _replay(chunks: list[bytes], last: Message | None, receive: Receive) -> Receive:
@@ -105,6 +140,6 @@ def _replay(chunks: list[bytes], last: Message | None, receive: Receive) -> Rece
     return replay
 
 
-def install(app: Any, limit: int) -> None:
+def install(app: Any, limit: int, idle_timeout_s: float = 300.0) -> None:
     """Add the middleware to a Starlette/FastAPI app."""
-    app.add_middleware(BodyLimit, limit=limit)
+    app.add_middleware(BodyLimit, limit=limit, idle_timeout_s=idle_timeout_s)

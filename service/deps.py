@@ -36,8 +36,8 @@ async def require_json(request: Request) -> None:
     from service.errors import Problem
 
     media = request.headers.get("content-type", "").split(";", 1)[0].strip().lower()
-    if media and media != "application/json" and not media.endswith("+json"):
-        raise Problem(415, f"unsupported content type {media!r}: send application/json")
+    if media != "application/json" and not media.endswith("+json"):
+        raise Problem(415, f"unsupported content type {media or 'none'!r}: send application/json")
 
 
 JsonBody = Depends(require_json)

@@ -52,7 +52,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.store = Store(settings.store_url)
     app.state.storage = Storage(settings.data_dir)
     errors.install(app)
-    body_limit.install(app, settings.max_json_bytes)
+    body_limit.install(app, settings.max_json_bytes, settings.upload_idle_timeout_s)
     for module in (health, algorithms, datasets, uploads, jobs):
         app.include_router(module.router)
     return app

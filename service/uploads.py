@@ -8,6 +8,7 @@ import logging
 import queue
 import re
 import threading
+import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -148,17 +149,32 @@ def check_declared_length(request: Request, limit: int) -> None:
 
 
 UPLOAD_IDLE_TIMEOUT_S = 300.0  # a body that sends nothing for this long is given up (408)
+UPLOAD_MIN_RATE_BYTES_S = 1024.0  # ... or that averages less than this once that time passed
 
 
 async def body_chunks(request: Request) -> AsyncIterator[bytes]:
-    """``request.stream()`` with a bound on the silence between chunks (the app's setting
-    ``upload_idle_timeout_s``): a stalled client (or a slow-loris one) would otherwise hold its
-    connection and upload thread for ever."""
+    """``request.stream()`` with bounds on silence and on trickling (the app's settings
+    ``upload_idle_timeout_s`` and ``upload_min_rate_bytes_s``): a stalled client, or a slow-loris
+    one sending a byte now and then, would otherwise hold its connection and thread for ever.
+
+    The rate is the average since the body began, judged once the idle timeout has passed, so
+    a slow start or a short pause on a real link is not punished."""
     app = getattr(request, "scope", {}).get("app")  # duck-typed requests in tests have none
     settings = getattr(getattr(app, "state", None), "settings", None)
     idle_timeout_s = float(getattr(settings, "upload_idle_timeout_s", UPLOAD_IDLE_TIMEOUT_S))
+    min_rate = float(getattr(settings, "upload_min_rate_bytes_s", UPLOAD_MIN_RATE_BYTES_S))
     chunks = request.stream().__aiter__()
+    began, received = time.monotonic(), 0
     while True:
+        elapsed = time.monotonic() - began
+        if elapsed > idle_timeout_s and received < min_rate * elapsed:
+            raise Problem(
+                408,
+                f"the upload averaged {received / elapsed:.0f} bytes/s over {elapsed:.0f} s, "
+                f"under the {min_rate:g} bytes/s the server requires; it was given up (a tus "
+                "upload can be resumed)",
+                headers={"Connection": "close"},
+            )
         try:
             chunk = await asyncio.wait_for(chunks.__anext__(), timeout=idle_timeout_s)
         except StopAsyncIteration:
@@ -170,6 +186,7 @@ async def body_chunks(request: Request) -> AsyncIterator[bytes]:
                 "upload can be resumed)",
                 headers={"Connection": "close"},
             ) from None
+        received += len(chunk)
         yield chunk
 
 

@@ -47,6 +47,8 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(default=8 * 1024**2, ge=1024)
     # An upload body that sends nothing for this long is answered 408 and dropped.
     upload_idle_timeout_s: float = Field(default=300.0, gt=0)
+    # ... or that averages fewer bytes per second than this once that time has passed.
+    upload_min_rate_bytes_s: float = Field(default=1024.0, ge=0)
     max_array_elements: int = Field(default=2 * 1024**3, ge=1)
     max_dimension: int = Field(default=65_536, ge=1)
     max_iterations: int = Field(default=100_000, ge=1)

@@ -627,6 +627,11 @@ def test_json_bodies_are_bounded_before_anything_reads_them(
         "/v1/datasets", content=chunks(), headers={"content-type": "application/json"}
     )
     assert_problem(chunked, 413, "larger than")
+    # an upload's content type does not exempt a JSON route: it is bounded the same way
+    disguised = client.post(
+        "/v1/jobs", content=chunks(), headers={"content-type": "multipart/form-data; boundary=x"}
+    )
+    assert_problem(disguised, 413, "larger than")
     small = client.post("/v1/jobs", json={"dataset_id": "ds_missing", "algorithm": "fbp"})
     assert small.status_code == 404 or small.status_code == 422, small.text
 
@@ -696,6 +701,8 @@ def test_job_body_that_is_not_json_is_415(client: TestClient, dataset: dict[str,
     body = json.dumps({"dataset_id": dataset["id"], "algorithm": "fbp"})
     response = client.post("/v1/jobs", content=body, headers={"content-type": "text/plain"})
     assert_problem(response, 415, "application/json")
+    untyped = client.post("/v1/jobs", content=body, headers={"content-type": ""})
+    assert_problem(untyped, 415, "application/json")
     ok = client.post("/v1/jobs", content=body, headers={"content-type": "application/json"})
     assert ok.status_code == 202, ok.text
 
@@ -758,3 +765,54 @@ def test_a_stalled_upload_body_is_given_up_with_408() -> None:
     with pytest.raises(Problem) as info:
         asyncio.run(read())
     assert info.value.status == 408 and "sent nothing for 0.2 s" in info.value.detail
+
+
+def test_a_json_body_that_stalls_is_408() -> None:
+    import asyncio
+
+    from service.body_limit import BodyLimit
+
+    async def app(scope: Any, receive: Any, send: Any) -> None:
+        raise AssertionError("the app must not be reached")
+
+    sent: list[dict[str, Any]] = []
+    pending = [{"type": "http.request", "body": b'{"a"', "more_body": True}]
+
+    async def receive() -> dict[str, Any]:
+        if pending:
+            return pending.pop()
+        await asyncio.sleep(3600)
+        raise AssertionError("unreachable")
+
+    async def send(message: dict[str, Any]) -> None:
+        sent.append(message)
+
+    scope = {"type": "http", "method": "POST", "path": "/v1/jobs", "headers": []}
+    asyncio.run(BodyLimit(app, limit=1024, idle_timeout_s=0.2)(scope, receive, send))
+    assert sent[0]["status"] == 408 and b"sent nothing for 0.2 s" in sent[1]["body"]
+
+
+def test_a_trickling_upload_body_is_given_up_with_408() -> None:
+    """One byte now and then (slow loris) is never silent, so the average rate bounds it."""
+    import asyncio
+    from types import SimpleNamespace
+
+    from starlette.requests import Request
+
+    from service.errors import Problem
+    from service.uploads import body_chunks
+
+    async def receive() -> dict[str, Any]:
+        await asyncio.sleep(0.02)
+        return {"type": "http.request", "body": b"x", "more_body": True}
+
+    limits = SimpleNamespace(upload_idle_timeout_s=0.2, upload_min_rate_bytes_s=1000.0)
+    app = SimpleNamespace(state=SimpleNamespace(settings=limits))
+    request = Request({"type": "http", "method": "POST", "headers": [], "app": app}, receive)
+
+    async def read() -> int:
+        return len([chunk async for chunk in body_chunks(request)])
+
+    with pytest.raises(Problem) as info:
+        asyncio.run(read())
+    assert info.value.status == 408 and "bytes/s" in info.value.detail
