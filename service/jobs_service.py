@@ -105,15 +105,6 @@ def submit_job(
         if existing is not None:
             return _replay(existing, body, entry.name, params_json, idempotency_key), False
     _iteration_limits(params_json, settings.max_iterations)
-    planned = getattr(params, "iterations_to_run", None)  # a preset's iterations, e.g. siren
-    if planned is not None and params_json.get("iterations") is None:
-        if planned() > settings.max_iterations:
-            raise Problem(
-                422,
-                f"params.iterations: the preset runs {planned()} iterations, over the limit of "
-                f"{settings.max_iterations}; set iterations",
-                errors=[{"field": "params.iterations", "message": "preset over the limit"}],
-            )
     _check_references(params_json, principal, store, storage)
     _check_server_paths(params_json, settings)
     dataset = store.get_dataset(body.dataset_id)
@@ -159,8 +150,18 @@ def submit_job(
             raise Problem(
                 422, str(exc), errors=[{"field": "geometry", "message": str(exc)}]
             ) from exc
-    subsets = params_json.get("subsets")
     angles = _angle_count(dataset.shape)
+    # a default filled in at run time (a siren preset, spectral's Table 1 by view count)
+    planning = getattr(params, "iterations_to_run", None)
+    planned = planning(angles) if planning is not None else None
+    if params_json.get("iterations") is None and planned and planned > settings.max_iterations:
+        raise Problem(
+            422,
+            f"params.iterations: the default runs {planned} iterations, over the limit of "
+            f"{settings.max_iterations}; set iterations",
+            errors=[{"field": "params.iterations", "message": "default over the limit"}],
+        )
+    subsets = params_json.get("subsets")
     if isinstance(subsets, int) and angles is not None and subsets > angles:
         raise Problem(
             422,

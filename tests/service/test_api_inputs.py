@@ -679,8 +679,8 @@ def test_iteration_limit_covers_a_presets_iterations(settings: Settings, tmp_pat
             body = {"dataset_id": dataset_id, "algorithm": "siren", "params": params}
             return client.post("/v1/jobs", json=body)
 
-        assert_problem(submit({}), 422, "the preset runs 1500 iterations")
-        assert_problem(submit({"preset": "paper"}), 422, "the preset runs 4500 iterations")
+        assert_problem(submit({}), 422, "the default runs 1500 iterations")
+        assert_problem(submit({"preset": "paper"}), 422, "the default runs 4500 iterations")
         accepted = submit({"iterations": 20})
         assert accepted.status_code == 202, accepted.text
         client.post(f"/v1/jobs/{accepted.json()['id']}/cancel")
@@ -816,3 +816,15 @@ def test_a_trickling_upload_body_is_given_up_with_408() -> None:
     with pytest.raises(Problem) as info:
         asyncio.run(read())
     assert info.value.status == 408 and "bytes/s" in info.value.detail
+
+
+def test_spectral_default_iterations_are_planned_from_the_view_count() -> None:
+    """Table 1's count the run will fill in, so the service can bound it at submission."""
+    from algorithms.spectral.joint import default_iterations
+    from workers.params.spectral import SpectralParams
+
+    params = SpectralParams.model_validate({"calibration": "job_x", "regularizer": "tnv"})
+    assert params.iterations_to_run(7) == default_iterations("tnv", 7) == 750
+    assert params.iterations_to_run(None) is None  # unknown view count: nothing to bound
+    explicit = SpectralParams.model_validate({"calibration": "job_x", "iterations": 30})
+    assert explicit.iterations_to_run(7) == 30

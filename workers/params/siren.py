@@ -60,7 +60,7 @@ class SirenParams(AlgorithmParams):
     )
     seed: Annotated[int, Field(ge=0)] = 0
 
-    def iterations_to_run(self) -> int:
+    def iterations_to_run(self, angles: int | None = None) -> int:
         """The iterations the fit will take, preset included (for the service's limit)."""
         if self.iterations is not None:
             return self.iterations

@@ -119,6 +119,18 @@ class _Reconstruction(AlgorithmParams):
     tol: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
         2e-3, description="stop when both relative PDHG residuals fall below this"
     )
+
+    def iterations_to_run(self, angles: int | None = None) -> int | None:
+        """The iterations the reconstruction will take (Table 1 by default), for the service's
+        limit; None when the default depends on an unknown view count."""
+        if self.iterations is not None:
+            return self.iterations
+        if angles is None:
+            return None
+        from algorithms.spectral.iterations import default_iterations
+
+        return default_iterations(self.regularizer, angles)
+
     erosion: Annotated[int, Field(ge=0, le=50)] = Field(
         2, description="pixels eroded from each region before averaging its LACs"
     )
