@@ -209,7 +209,7 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         from workers.catalog import load_pipeline
 
         summary = load_pipeline(entry)(ctx, params) or {}
-        if dataset is not None:
+        if dataset is not None and row.geometry is None:  # a job geometry settles them anew
             summary = _with_dataset_warnings(summary, dataset.shape.get("warnings") or [])
         state, error = "succeeded", None
     except JobCancelled as exc:

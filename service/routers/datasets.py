@@ -19,7 +19,13 @@ from service.errors import Problem, remove_or_503, validation_errors
 from service.pagination import PageSize, PageToken, check_page_size, invalid_page_token
 from service.schemas import DatasetList, DatasetPublic, DatasetRegister
 from service.settings import SettingsDep
-from service.uploads import check_declared_length, receive_multipart, receive_raw, stored_name
+from service.uploads import (
+    MAX_FORM_FIELD,
+    check_declared_length,
+    receive_multipart,
+    receive_raw,
+    stored_name,
+)
 from workers.store import PageTokenError
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
@@ -101,7 +107,10 @@ async def create_dataset(
             part = folder / ".upload.part"
             got = await receive_raw(request, part, settings.max_upload_bytes)
             got.filename = request.headers.get("x-filename", "data.h5")
-            geometry = parse_geometry_field(request.headers.get("x-geometry"))
+            header = request.headers.get("x-geometry")
+            if header is not None and len(header) > MAX_FORM_FIELD:  # as the multipart field
+                raise Problem(413, f"X-Geometry is larger than {MAX_FORM_FIELD} bytes")
+            geometry = parse_geometry_field(header)
         if got.size == 0:
             raise Problem(
                 422, "the uploaded file is empty", errors=[{"field": "file", "message": "empty"}]

@@ -18,7 +18,7 @@ from starlette.requests import ClientDisconnect
 from service.auth import Submitter
 from service.datasets_service import finalize_dataset, new_dataset_dir, parse_geometry_field
 from service.deps import StorageDep, StoreDep
-from service.errors import TUS_RESUMABLE, Problem
+from service.errors import TUS_RESUMABLE, Problem, remove_or_503
 from service.settings import SettingsDep
 from service.uploads import body_chunks, stored_name
 from workers.storage import Storage
@@ -72,9 +72,15 @@ def _parse_metadata(header: str) -> dict[str, str]:
     for item in filter(None, (p.strip() for p in header.split(","))):
         key, _, value = item.partition(" ")
         try:
-            out[key] = base64.b64decode(value, validate=True).decode() if value else ""
+            raw = base64.b64decode(value, validate=True) if value else b""
         except ValueError:
             raise Problem(400, f"Upload-Metadata value of {key!r} is not base64") from None
+        try:
+            out[key] = raw.decode()
+        except UnicodeDecodeError:
+            raise Problem(
+                400, f"Upload-Metadata value of {key!r} is base64 but not UTF-8 text"
+            ) from None
     return out
 
 
@@ -213,6 +219,10 @@ def tus_delete(
 ) -> Response:
     _require_tus(request)
     _load(storage, upload_id, "*" if principal.is_admin else principal.name)
-    storage.upload_path(upload_id).unlink(missing_ok=True)
-    _meta_path(storage, upload_id).unlink(missing_ok=True)
+
+    def remove() -> None:  # the data first: the metadata is what makes the upload exist
+        storage.upload_path(upload_id).unlink(missing_ok=True)
+        _meta_path(storage, upload_id).unlink(missing_ok=True)
+
+    remove_or_503(remove, upload_id)
     return Response(status_code=204, headers={"Tus-Resumable": TUS_VERSION})

@@ -589,6 +589,10 @@ def test_upload_answers_with_warnings_for_likely_mistakes(
     # jobs run on the geometry stored at upload, which hides the cause: the note is carried over
     job = wait_state(client, submit_job(client, dataset_id, "fbp")["id"], ("succeeded", "failed"))
     assert job["state"] == "succeeded" and job["summary"]["warnings"] == [note]
+    # a job that brings its own geometry has settled the angles: nothing to carry over
+    body = {"dataset_id": dataset_id, "algorithm": "fbp", "geometry": geometry_2d(12, 16)}
+    own = wait_state(client, client.post("/v1/jobs", json=body).json()["id"], ("succeeded",))
+    assert own["summary"]["warnings"] == []
     clean = upload(client, write_dx(tmp_path / "deg.h5", shape=(12, 1, 16)))
     assert clean.status_code == 201 and clean.json()["warnings"] == []
 
