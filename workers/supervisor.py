@@ -56,6 +56,29 @@ def prune_orphan_uploads(store: Store, storage: Storage, older_than_s: float) ->
     return removed
 
 
+TUS_UPLOAD_EXPIRY_S = 7 * 86400.0  # an unfinished tus upload untouched this long is dropped
+
+
+def prune_stale_tus_uploads(storage: Storage, older_than_s: float) -> int:
+    """Remove unfinished tus uploads (``uploads/<id>`` and its ``.json``) nobody has resumed for
+    ``older_than_s``: a client that gave up would otherwise leave its partial file for ever."""
+    root = storage.root / "uploads"
+    cutoff = time.time() - older_than_s
+    removed = 0
+    for meta in sorted(root.glob("*.json")) if root.is_dir() else []:
+        data = meta.with_suffix("")
+        try:
+            newest = max(p.stat().st_mtime for p in (meta, data) if p.exists())
+        except (OSError, ValueError):
+            continue
+        if newest < cutoff:
+            data.unlink(missing_ok=True)
+            meta.unlink(missing_ok=True)
+            log.info("removed the stale tus upload %s", data.name)
+            removed += 1
+    return removed
+
+
 def recover_on_start(store: Store, executor: Executor) -> int:
     """After a restart of a local deployment: queue again the jobs whose worker is gone.
 
@@ -121,6 +144,7 @@ class Supervisor(threading.Thread):
             if self.settings.retention_days > 0:
                 prune_expired(self.store, self.storage)
             prune_orphan_uploads(self.store, self.storage, ORPHAN_UPLOAD_AGE_S)
+            prune_stale_tus_uploads(self.storage, TUS_UPLOAD_EXPIRY_S)
 
     def _check_broker(self) -> None:
         try:

@@ -440,3 +440,22 @@ def test_abandoned_upload_folders_are_pruned(
     for path in [kept, *kept.iterdir()]:
         os.utime(path, (old, old))
     assert prune_orphan_uploads(store, storage, older_than_s=3600) == 0 and kept.exists()
+
+
+def test_stale_tus_uploads_are_pruned(settings: Settings) -> None:
+    import os
+    import time
+
+    from workers.storage import Storage
+    from workers.supervisor import prune_stale_tus_uploads
+
+    storage = Storage(settings.data_dir)
+    for name, age in (("up_old", 8 * 86400), ("up_new", 60)):
+        data = storage.upload_path(name)
+        data.write_bytes(b"partial")
+        data.with_suffix(".json").write_text("{}")
+        for path in (data, data.with_suffix(".json")):
+            os.utime(path, (time.time() - age, time.time() - age))
+    assert prune_stale_tus_uploads(storage, older_than_s=7 * 86400) == 1
+    assert not storage.upload_path("up_old").exists()
+    assert storage.upload_path("up_new").exists()
