@@ -269,8 +269,11 @@ def _parallel_conjugate_objective(sino: np.ndarray, angles: np.ndarray):  # noqa
     ext_angles = np.append(rel[order], rel[order][0] + 2 * np.pi)
     ext_sino = np.vstack([sino[order], sino[order][:1]])
     gaps = np.diff(ext_angles)
-    if len(angles) < 16 or gaps.max() > 1.5 * np.median(gaps):
-        raise ValueError("parallel conjugate-ray centre estimation needs a full turn of angles")
+    if len(angles) < 16 or gaps.max() > np.deg2rad(15.0):  # views at theta + pi interpolated
+        raise ValueError(
+            "parallel conjugate-ray centre estimation needs a full turn of angles "
+            "(at least 16, no gap over 15 degrees)"
+        )
     target = np.mod(rel + np.pi, 2 * np.pi)
     view = np.interp(target, ext_angles, np.arange(len(ext_angles)))
     v0 = np.clip(np.floor(view).astype(np.int64), 0, len(ext_angles) - 2)

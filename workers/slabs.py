@@ -93,6 +93,7 @@ def _merged_summaries(summaries: list[dict[str, Any]]) -> dict[str, Any]:
             "algorithm_version",
             "center_offset_used",
             "center_offset_estimated",
+            "center_offset_method",
         )
         if key in first
     }

@@ -670,55 +670,95 @@ def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     return float(coef[0])
 
 
-def _estimate_center_offset(data: np.ndarray, geometry: Geometry) -> tuple[float, str]:
-    """Centre-of-rotation offset (detector pixels) and the method used (``algorithms.
-    preprocessing``): Vo's Fourier method for parallel beams covering a half turn; for fan and
-    cone beams over more than a half turn but less than a full one (short scans), conjugate
-    rays; otherwise the centre-of-mass sinusoid fit (exact for parallel beams over any arc and,
+def _estimate_center_offset(
+    data: np.ndarray, geometry: Geometry
+) -> tuple[float, str, float | None]:
+    """Centre-of-rotation offset (detector pixels), the method used and its search range
+    (``algorithms.preprocessing``; None for the centre of mass, which has none): Vo's Fourier
+    method for parallel beams covering a half turn; for fan and cone beams over more than a half
+    turn but less than a full one (short scans), conjugate rays; for full turns with the object
+    cut at the detector edge (offset detectors), conjugate rays over nearly the whole detector;
+    otherwise the centre-of-mass sinusoid fit (exact for parallel beams over any arc and,
     measured, for fan beams over a full turn, but 2 px off on a 230-degree fan short scan)."""
     from algorithms.preprocessing import estimate_center_offset
 
-    if _full_turn(geometry) and _truncated(data):
+    columns = data.shape[-1]
+    if _covers_full_turn(geometry) and _truncated(data):
         # an offset ("half-acquisition") detector: the object reaches past the short side, so
         # Vo's method and the centre of mass fail (18 px found for a true 24); conjugate rays
         # over nearly the whole detector do not
-        columns = data.shape[-1]
+        wide = columns / 2.0 - 2.0
         try:
-            offset = estimate_center_offset(
-                data, geometry, search_range=columns / 2.0 - 2.0, method="conjugate"
-            )
+            offset = estimate_center_offset(data, geometry, search_range=wide, method="conjugate")
         except ValueError:
             pass
         else:
             kind = "parallel" if geometry.type in ("parallel2d", "parallel3d") else "fan"
-            return float(offset), f"{kind}-conjugate"
+            return float(offset), f"{kind}-conjugate", wide
     if geometry.type in ("parallel2d", "parallel3d"):
         try:
-            return float(estimate_center_offset(data, geometry)), "vo-fourier"
+            return float(estimate_center_offset(data, geometry)), "vo-fourier", columns / 4.0
         except ValueError:
             pass  # e.g. less than a half turn of angles
     elif not _full_turn(geometry):
         try:
-            return float(estimate_center_offset(data, geometry)), "fan-conjugate"
+            return float(estimate_center_offset(data, geometry)), "fan-conjugate", columns / 4.0
         except ValueError:
             pass  # less than a half turn: no conjugate rays to compare
-    return _com_center_offset(data, geometry), "centre-of-mass"
+    return _com_center_offset(data, geometry), "centre-of-mass", None
 
 
-TRUNCATION_LEVEL = 0.05  # an edge column above this fraction of the peak: the object is cut
+def _centre_warnings(
+    offset: float, method: str, search_range: float | None, data: np.ndarray
+) -> list[str]:
+    """Estimates to be wary of: said in ``meta["warnings"]``, since a wrong axis still
+    reconstructs (blurred, with wrong values) and exits 0."""
+    notes = []
+    if method == "centre-of-mass" and _truncated(data):
+        notes.append(
+            "the centre of rotation was estimated from the projections' centres of mass, but "
+            "the object reaches the detector's edge, where that estimate is biased; give "
+            "center_offset (a full turn of angles lets the conjugate-ray estimate work)"
+        )
+    if search_range is not None and abs(offset) > search_range - 0.6:
+        notes.append(
+            f"the estimated centre offset {offset:.2f} px lies at the edge of the range searched "
+            f"(±{search_range:.1f} px): the axis may lie further out; give center_offset"
+        )
+    return notes
+
+
+TRUNCATION_LEVEL = 0.01  # an edge column above this fraction of the peak: the object is cut
 
 
 def _truncated(data: np.ndarray) -> bool:
-    """True when the object reaches the detector's edge in some view (first or last column)."""
+    """True when the object reaches the detector's edge (first or last column).
+
+    On the detector profile averaged over views (and rows): noise averages out, so a faint
+    holder crossing the edge (a few % of the peak) counts, and an object cut in only some
+    views still lifts the mean at its edge.
+    """
     arr = np.asarray(data, dtype=np.float64)
-    peak = float(np.max(np.abs(arr))) if arr.size else 0.0
+    if arr.size == 0:
+        return False
+    profile = arr.reshape(-1, arr.shape[-1]).mean(axis=0)
+    peak = float(np.max(profile))
     if peak <= 0:
         return False
-    edges = np.abs(arr[..., [0, -1]])
-    per_view = edges.max(axis=-1)
-    per_view = per_view.max(axis=-1) if per_view.ndim > 1 else per_view
-    # in a fifth of the views or more: noise and a few odd views do not count
-    return bool(np.mean(per_view > TRUNCATION_LEVEL * peak) >= 0.2)
+    return bool(max(profile[0], profile[-1]) > TRUNCATION_LEVEL * peak)
+
+
+FULL_TURN_MAX_GAP = np.deg2rad(15.0)  # conjugate views are interpolated across gaps up to this
+
+
+def _covers_full_turn(geometry: Geometry) -> bool:
+    """True when the angles go round once with no gap over 15 degrees (a dropped view or an
+    irregular list is fine for the conjugate-ray estimate, unlike ``_full_turn``'s even step)."""
+    t = np.sort(np.mod(geometry.angles_array(), 2 * np.pi))
+    if len(t) < 16:
+        return False
+    gaps = np.diff(np.append(t, t[0] + 2 * np.pi))
+    return bool(gaps.max() <= FULL_TURN_MAX_GAP)
 
 
 def _full_turn(geometry: Geometry) -> bool:
@@ -894,12 +934,14 @@ def _load(
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
     offset_used: float | None = None
     center_method = "given"
+    centre_notes: list[str] = []
     if spec.needs_center_estimate:
         if center_offset is not None:
             offset_used = float(center_offset)
         else:
             probe, probe_geo = _center_probe(src, spec, shape, slab, data)
-            offset_used, center_method = _estimate_center_offset(probe, probe_geo)
+            offset_used, center_method, searched = _estimate_center_offset(probe, probe_geo)
+            centre_notes = _centre_warnings(offset_used, center_method, searched, probe)
     geo = spec.to_geometry(center_offset=offset_used)
     full_json = geometry_to_json(geo)
     if slab is not None:
@@ -919,7 +961,7 @@ def _load(
             "center_offset_estimated": offset_used is not None and center_offset is None,
             "center_offset_method": center_method,
             "preprocessed": preprocessed,
-            "warnings": warnings,
+            "warnings": [*warnings, *centre_notes],
             "full_shape": list(shape),
             "full_geometry_json": full_json,
         },

@@ -522,3 +522,53 @@ def test_likely_mistakes_are_said_not_refused(tmp_path: Path, rng: np.random.Gen
     assert "no flats and darks" in note
     write_data_exchange(tmp_path / "ok.h5", _sino(rng), THETA)
     assert load_dataset(tmp_path / "ok.h5").meta["warnings"] == []
+
+
+def _offset_scan(tmp_path: Path, kind: str, angles_deg: np.ndarray, offset: float, shapes) -> Path:
+    """Analytic data of ``shapes`` on a 96-pixel detector, the axis ``offset`` px off centre."""
+    from algorithms.geometry import Fan2D, Parallel2D, VolumeGrid
+    from algorithms.phantoms.analytic import line_integrals
+    from algorithms.rays import ray_bundle
+
+    grid = VolumeGrid(shape=(128, 128), voxel_size=(1.0, 1.0))
+    common = {"angles": tuple(np.deg2rad(angles_deg)), "center_offset": offset, "volume": grid}
+    geo = (
+        Parallel2D(det_count=96, det_spacing=1.0, **common)
+        if kind == "parallel2d"
+        else Fan2D(
+            det_count=96, det_spacing=1.5, source_origin=256.0, origin_detector=128.0, **common
+        )
+    )
+    data = line_integrals(shapes, *ray_bundle(geo))
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    write_data_exchange(tmp_path / f"{kind}.h5", data[:, None, :], angles_deg, auto)
+    return tmp_path / f"{kind}.h5"
+
+
+@pytest.mark.parametrize("kind", ["parallel2d", "fan2d"])
+def test_half_acquisition_centre_with_a_dropped_view_and_a_faint_holder(
+    tmp_path: Path, kind: str
+) -> None:
+    """A dropped frame (uneven steps) sent the parallel estimate to the centre of mass, 6.7 px
+    off; a holder at 1-3 % of the peak crossing the edge was not seen as cut (0.8-1.4 px off)."""
+    from algorithms.phantoms.analytic import Ellipse
+
+    holder = Ellipse(center=(0.0, 0.0), axes=(56.0, 50.0), value=0.02)
+    sample = Ellipse(center=(-5.0, 3.0), axes=(15.0, 15.0), value=1.0)
+    angles = np.delete(np.arange(360.0), 100)
+    ds = load_dataset(_offset_scan(tmp_path, kind, angles, 20.0, [holder, sample]))
+    assert (
+        ds.meta["center_offset_method"]
+        == f"{'parallel' if kind == 'parallel2d' else 'fan'}-conjugate"
+    )
+    assert abs(ds.meta["center_offset_used"] - 20.0) < 0.1
+    assert not any("centre" in w for w in ds.meta["warnings"])
+
+
+def test_an_estimate_at_the_edge_of_its_search_is_a_warning(tmp_path: Path) -> None:
+    from algorithms.phantoms.analytic import Ellipse
+
+    sample = [Ellipse(center=(5.0, 0.0), axes=(40.0, 35.0), value=0.5)]
+    ds = load_dataset(_offset_scan(tmp_path, "parallel2d", np.arange(360.0), 47.0, sample))
+    assert any("edge of the range searched" in w for w in ds.meta["warnings"])

@@ -243,6 +243,7 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
         "shape": list(vol_np.shape),
         "center_offset_used": ds.meta["center_offset_used"],
         "center_offset_estimated": ds.meta["center_offset_estimated"],
+        "center_offset_method": ds.meta.get("center_offset_method"),
         "rows": ds.meta["rows"],
         "iterations": len(records),
         "final_relative_residual": residual,

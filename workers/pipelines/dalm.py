@@ -122,6 +122,7 @@ def run(ctx: JobContext, params: DALMParams) -> dict[str, Any]:
         "vertices": int(len(alm.vertices)),
         "seconds": seconds,
         "center_offset_used": ds.meta.get("center_offset_used"),
+        "center_offset_method": ds.meta.get("center_offset_method"),
         "starts": result.starts,
         "warnings": list(ds.meta.get("warnings", [])),
     }

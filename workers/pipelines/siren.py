@@ -120,6 +120,7 @@ def run(ctx: JobContext, params: SirenParams) -> dict[str, Any]:
         "seconds_per_iteration": round(result.seconds_per_iteration, 5),
         "final_loss": result.convergence[-1]["loss"] if result.convergence else None,
         "center_offset_used": ds.meta.get("center_offset_used"),
+        "center_offset_method": ds.meta.get("center_offset_method"),
         "rows": ds.meta.get("rows"),
         "seconds": round(time.perf_counter() - start, 3),
         "warnings": list(ds.meta.get("warnings", [])),
