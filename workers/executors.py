@@ -140,8 +140,12 @@ class LocalExecutor:
                 proc.terminate()
         for proc in processes:
             proc.join(timeout=5.0)
+        for proc in processes:  # deaf to SIGTERM (e.g. inside a compiled kernel): make sure
+            if proc.is_alive():
+                proc.kill()
+                proc.join(timeout=2.0)
         if any(proc.is_alive() for proc in processes):
-            return  # still writing: leave its job to the lease check of the next start
+            return  # still there: leave its job to the lease check of the next start
         store = Store(self.settings.store_url)
         for job_id in inflight:
             store.requeue(job_id, "server stopped", only_expired=False, refund=True)
