@@ -650,6 +650,68 @@ def _flat_dark_log(raw: np.ndarray, white: np.ndarray, dark: np.ndarray) -> np.n
     return minus_log(flat_dark_correct(raw, white, dark))
 
 
+SATURATED_FRACTION = 0.5  # a pixel at the integer maximum in this share of projections is stuck
+
+
+def _repair_bad_pixels(
+    data: np.ndarray, raw: np.ndarray, white: np.ndarray, dark: np.ndarray
+) -> tuple[np.ndarray, list[str]]:
+    """Detector pixels without usable signal, filled in from their row neighbours, and a note.
+
+    A pixel whose flat is not above its dark (dead, or a dark brighter than the flat) has no
+    transmission at all: -log clipped it to 13.8 in every view, a ring in the image and a
+    column the centre estimate locked onto. One stuck at the integer maximum in most
+    projections (saturated, while its flat is not) is as bad. Both are interpolated linearly
+    along the detector row from the nearest good pixels, in every view (slab-independent).
+    """
+    dead = (np.asarray(white, np.float64) - np.asarray(dark, np.float64)) <= 0
+    saturated = np.zeros_like(dead)
+    if np.dtype(raw.dtype).kind in "iu":
+        top = np.iinfo(raw.dtype).max
+        share = np.mean(np.asarray(raw) == top, axis=-3)  # over the angles
+        saturated = (share >= SATURATED_FRACTION) & (np.asarray(white) < top)
+    bad = dead | saturated
+    if not bad.any():
+        return data, []
+    out = np.array(data, dtype=np.float32, copy=True)  # (…bins, angles, rows, cols)
+    for index in zip(*np.nonzero(bad.any(axis=-1)), strict=True):  # (…bins, row) with bad pixels
+        mask = bad[index]
+        if mask.all():
+            continue  # a whole row without signal: nothing to interpolate from
+        good, cols = np.nonzero(~mask)[0], np.nonzero(mask)[0]
+        after = np.searchsorted(good, cols)  # index of the first good pixel right of each
+        g_left = good[np.clip(after - 1, 0, len(good) - 1)]
+        g_right = good[np.clip(after, 0, len(good) - 1)]
+        g_left = np.where(after == 0, g_right, g_left)  # no good pixel on the left
+        g_right = np.where(after == len(good), g_left, g_right)  # none on the right
+        span = np.maximum(g_right - g_left, 1)
+        w_right = np.where(g_right == g_left, 0.0, (cols - g_left) / span)
+        block = out[(*index[:-1], slice(None), index[-1])]  # a view: (angles, cols)
+        block[:, cols] = (1 - w_right) * block[:, g_left] + w_right * block[:, g_right]
+    where = np.argwhere(bad)[0]
+    note = (
+        f"{int(bad.sum())} detector pixel(s) give no usable signal ({int(dead.sum())} with the "
+        f"flat not above the dark, {int((saturated & ~dead).sum())} saturated in most "
+        f"projections; the first at (row, col) {tuple(int(i) for i in where[-2:])}); they were "
+        "filled in from their neighbours along the detector row"
+    )
+    return out, [note]
+
+
+def _transmission_note(data: np.ndarray, name: str) -> list[str]:
+    """Float data without flats that look like transmissions (air near 1), not line integrals."""
+    if np.dtype(data.dtype).kind != "f" or data.size == 0:
+        return []
+    edges = np.asarray(data[..., [0, -1]], dtype=np.float64)
+    low, high = float(np.min(data)), float(np.max(data))
+    if low >= 0.0 and high <= 1.05 and float(np.median(edges)) > 0.9:
+        return [
+            f"{name} looks like transmissions (values in [0, 1], about 1 at the detector edges, "
+            "where air is) rather than line integrals: take -log first, or give flats and darks"
+        ]
+    return []
+
+
 def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     """Sinusoid fit of the projections' centres of mass, com(theta) = c + a cos + b sin: exact for
     parallel-beam line integrals over any arc, approximate for fan/cone beams."""
@@ -923,12 +985,14 @@ def _load(
             )
         _check_finite(raw, src.data_name)  # before -log, which would clip a NaN to a finite value
         data = _flat_dark_log(raw, white, dark)
+        data, pixel_notes = _repair_bad_pixels(data, raw, white, dark)
         preprocessed = True
     else:
         # A .npy memmap is read-only: copy it, so the arrays handed on are ordinary and writable.
         data = raw.astype(np.float32, copy=not raw.flags.writeable)
         preprocessed = False
-    warnings = _likely_mistakes(src, raw.dtype, preprocessed, source_of_geometry)
+        pixel_notes = _transmission_note(data, src.data_name)
+    warnings = [*_likely_mistakes(src, raw.dtype, preprocessed, source_of_geometry), *pixel_notes]
     _check_finite(data, src.data_name)
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)

@@ -572,3 +572,39 @@ def test_an_estimate_at_the_edge_of_its_search_is_a_warning(tmp_path: Path) -> N
     sample = [Ellipse(center=(5.0, 0.0), axes=(40.0, 35.0), value=0.5)]
     ds = load_dataset(_offset_scan(tmp_path, "parallel2d", np.arange(360.0), 47.0, sample))
     assert any("edge of the range searched" in w for w in ds.meta["warnings"])
+
+
+def test_pixels_without_signal_are_filled_in_and_named(tmp_path: Path) -> None:
+    """Flat not above dark (dead, or a dark brighter than the flat) and a pixel stuck at the
+    integer maximum: -log made them 13.8 or -1.2 in every view (a ring, and a column the centre
+    estimate locked onto, 7.5 px off)."""
+    geo = default_geometry("parallel2d", size=48, angles=60)
+    sim = simulate("shepp_logan", SimulationRequest(geometry=geo, photons=2e4, seed=3))
+    data, flat, dark = sim.data.copy(), sim.flat.copy(), sim.dark.copy()
+    data[:, 0, 20], flat[:, 0, 20], dark[:, 0, 20] = 0, 0, 0  # dead
+    dark[:, 0, 10], flat[:, 0, 10], data[:, 0, 10] = 5000, 3000, 4000  # dark above flat
+    data[:, 0, 30] = np.iinfo(data.dtype).max  # stuck at saturation, its flat is normal
+    auto = geometry_to_json(geo)
+    auto["center_offset"] = "auto"
+    write_data_exchange(tmp_path / "bad.h5", data, THETA_OF(geo), auto, flat, dark)
+    ds = load_dataset(tmp_path / "bad.h5")
+    (note,) = [w for w in ds.meta["warnings"] if "no usable signal" in w]
+    assert note.startswith("3 detector pixel(s)") and "1 saturated" in note
+    for col in (10, 20, 30):  # close to the clean line integrals again
+        assert np.abs(ds.data[:, col] - sim.clean[:, col]).max() < 0.15
+    assert abs(ds.meta["center_offset_used"]) < 0.3
+
+
+def test_transmissions_given_as_line_integrals_are_a_warning(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=32, angles=24)
+    sim = simulate("shepp_logan", SimulationRequest(geometry=geo))
+    transmission = np.exp(-sim.data).astype(np.float32)
+    write_data_exchange(tmp_path / "t.h5", transmission, THETA_OF(geo), geometry_to_json(geo))
+    ds = load_dataset(tmp_path / "t.h5")
+    assert any("looks like transmissions" in w for w in ds.meta["warnings"])
+    write_data_exchange(tmp_path / "p.h5", sim.data, THETA_OF(geo), geometry_to_json(geo))
+    assert not any("transmissions" in w for w in load_dataset(tmp_path / "p.h5").meta["warnings"])
+
+
+def THETA_OF(geo) -> np.ndarray:  # noqa: N802 - reads like the module's THETA
+    return np.rad2deg(geo.angles_array())
