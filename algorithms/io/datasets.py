@@ -424,7 +424,15 @@ def _open_nxtomo(
     flats = np.nonzero(keys == 1)[0]
     darks = np.nonzero(keys == 2)[0]
     if (len(flats) == 0) != (len(darks) == 0):
-        raise DatasetError("NXtomo file has flats without darks or darks without flats")
+        has, lacks = ("flats (image_key 1)", "darks (image_key 2)")[:: 1 if len(flats) else -1]
+        raise DatasetError(f"NXtomo {keys_ds.name} has {has} but no {lacks}: give both or neither")
+    unknown = sorted(set(np.unique(keys).tolist()) - {0, 1, 2, 3, 4})
+    key_notes: tuple[str, ...] = ()
+    if unknown:  # NXtomo defines 0-4; other keys are frames nobody said how to use
+        key_notes = (
+            f"{keys_ds.name} holds keys {unknown} that NXtomo does not define; those "
+            f"{int(np.isin(keys, unknown).sum())} frames were ignored",
+        )
     return _Source(
         "nxtomo",
         data,
@@ -437,7 +445,7 @@ def _open_nxtomo(
         file=f,
         angle_name=str(angles_ds.name),
         angle_units_given=bool(_units_attr(angles_ds)),
-        notes=_other_entries_note(f, root),
+        notes=_other_entries_note(f, root) + key_notes,
     )
 
 

@@ -608,3 +608,21 @@ def test_transmissions_given_as_line_integrals_are_a_warning(tmp_path: Path) -> 
 
 def THETA_OF(geo) -> np.ndarray:  # noqa: N802 - reads like the module's THETA
     return np.rad2deg(geo.angles_array())
+
+
+def test_nxtomo_names_the_missing_reference_and_unknown_keys(tmp_path: Path) -> None:
+    geo = default_geometry("parallel2d", size=24, angles=12)
+    sim = simulate("ring", SimulationRequest(geometry=geo, photons=2e4, seed=2))
+    write_nxtomo(tmp_path / "k.nxs", sim.data, THETA, flats=sim.flat, darks=sim.dark)
+    with h5py.File(tmp_path / "k.nxs", "a") as f:
+        keys = f["entry/instrument/detector/image_key"]
+        k = keys[()]
+        k[-1] = 7  # not an NXtomo key
+        keys[...] = k
+    ds = load_dataset(
+        tmp_path / "k.nxs", geometry=geometry_to_json(geo.with_angles(geo.angles[:-1]))
+    )
+    assert any("keys [7] that NXtomo does not define" in w for w in ds.meta["warnings"])
+    write_nxtomo(tmp_path / "f.nxs", sim.data, THETA, flats=sim.flat)
+    with pytest.raises(DatasetError, match=r"has flats \(image_key 1\) but no darks"):
+        load_dataset(tmp_path / "f.nxs")
