@@ -53,7 +53,7 @@ def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -
         raise InvalidDataset(f"data shape {list(shape)} is empty")
 
 
-def _check_finite(data: Any, frames: Any = None) -> None:
+def _check_finite(data: Any, frames: Any = None, name: str = "data") -> None:
     """Every value finite, read in blocks of whole projections into one reused buffer; only the
     ``frames`` a reader uses when given (NXtomo: not the invalid or alignment frames).
 
@@ -77,7 +77,7 @@ def _check_finite(data: Any, frames: Any = None) -> None:
         if not np.isfinite(block.sum(dtype=np.float64)):
             bad = np.argwhere(~np.isfinite(block))[0]
             where = [int(chunk[int(bad[0])]), *map(int, bad[1:])]
-            raise InvalidDataset(f"data contains NaN or Inf (first at index {where})")
+            raise InvalidDataset(f"{name} contains NaN or Inf (first at index {where})")
 
 
 def check_references(path: Path, roots: list[Path] | None) -> None:
@@ -190,7 +190,7 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
             _check_dims(dset.shape, max_elements, max_dimension)
             if dset.dtype.kind not in "fiu":
                 raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
-            _check_finite(dset, frames_read(fh))
+            _check_finite(dset, frames_read(fh), name=dset.name)
         except DatasetError as exc:
             raise InvalidDataset(str(exc)) from exc
         except (OSError, KeyError, RuntimeError) as exc:
