@@ -218,6 +218,7 @@ def test_cli_reconstruct_writes_mesh_volumes_and_convergence(tmp_path):
     assert code == 0
     result = json.loads((out / "result.json").read_text())
     assert result["volumes"]["1"] > 0 and result["faces"]["1"] > 100
+    assert result["center_offset_used"] == 0.0 and result["center_offset_method"] == "given"
     conv = json.loads((out / "convergence.json").read_text())
     assert len(conv["records"]) == 12 and "broken" in conv["records"][0]
     import trimesh

@@ -111,6 +111,8 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "broken_pixels": result.broken_pixels,
         "nesting_ok": all(e["ok"] for e in nesting) if nesting else None,
         "edge_used": params.edge_weight(),
+        "center_offset_used": ds.meta.get("center_offset_used"),
+        "center_offset_method": ds.meta.get("center_offset_method"),
         "events": result.events,
     }
     summary["warnings"] = list(ds.meta.get("warnings", [])) + _warnings(summary)
@@ -151,6 +153,8 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "volumes": summary["volumes"],
         "nesting_ok": summary["nesting_ok"],
         "edge_used": summary["edge_used"],
+        "center_offset_used": summary["center_offset_used"],
+        "center_offset_method": summary["center_offset_method"],
         "warnings": summary["warnings"],
         "seconds": seconds,
     }
