@@ -255,6 +255,7 @@ def calibrate(
     model = rho[:, None] * (z[:, None] ** (n_fit - 1.0) * p[None] + c[None])
     a, b, _ = solve_ab(lac, p, c)
     rho_est, z_est = rho_z_from_ab(a, b, n_fit)
+    _check_self_consistency(references, rho, z, rho_est, z_est)
     materials = []
     for k, r in enumerate(references):
         materials.append(
@@ -293,6 +294,31 @@ def calibrate(
         references=materials,
         residuals=residuals,
     )
+
+
+CALIBRATION_MAX_SELF_ERROR = 0.25  # a reference read back this far off: the scan is unusable
+
+
+def _check_self_consistency(
+    references: list[Any], rho: np.ndarray, z: np.ndarray, rho_est: np.ndarray, z_est: np.ndarray
+) -> None:
+    """Refuse a calibration that cannot read its own references back: a fit that is not
+    finite or positive (e.g. two ROIs swapped), or one reference more than 25 % off (an ROI on
+    air, a wrong density). Such a file would classify every bag wrongly."""
+    for k, r in enumerate(references):
+        fine = math.isfinite(rho_est[k]) and math.isfinite(z_est[k]) and rho_est[k] > 0
+        if not fine:
+            raise ValueError(
+                f"reference {r.name!r} reads back as rho_e {rho_est[k]:.3g}, Zeff {z_est[k]:.3g}: "
+                "its ROI or its material is probably wrong"
+            )
+        error = max(abs(rho_est[k] - rho[k]) / rho[k], abs(z_est[k] - z[k]) / z[k])
+        if error > CALIBRATION_MAX_SELF_ERROR:
+            raise ValueError(
+                f"reference {r.name!r} reads back {100 * error:.0f} % off (rho_e {rho_est[k]:.3f} "
+                f"for {rho[k]:.3f}, Zeff {z_est[k]:.2f} for {z[k]:.2f}): its ROI or its material "
+                "is probably wrong"
+            )
 
 
 def _calibration_warnings(n_fit: float, fitted: bool, z_refs: np.ndarray) -> list[str]:

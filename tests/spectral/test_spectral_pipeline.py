@@ -208,3 +208,35 @@ def test_bag_truth_labels_its_container_wall() -> None:
     np.testing.assert_allclose(
         sim.attenuations[wall], sim.volume[:, sim.labels == wall].max(axis=1), rtol=1e-5
     )
+
+
+def test_references_that_cannot_be_read_back_are_refused(tmp_path):
+    """Swapped ROIs gave a 'succeeded' calibration with negative rho_e and NaN Zeff (then every
+    screening job called it tampered with); duplicates fitted nonsense without a word."""
+    phantom = _phantom(CALIBRATION)
+    references = rod_references(phantom)
+    with pytest.raises(ValueError, match="is also reference 0"):
+        SpectralCalibrateParams(references=[references[0], *references])
+    same_roi = {**references[1], "roi": references[0]["roi"]}
+    with pytest.raises(ValueError, match="the same ROI as reference"):
+        SpectralCalibrateParams(references=[references[0], same_roi, *references[2:]])
+    swapped = [
+        {**references[0], "roi": references[1]["roi"]},
+        {**references[1], "roi": references[0]["roi"]},
+        *references[2:],
+    ]
+    params = SpectralCalibrateParams(references=swapped, iterations=60, **{"lambda": 2.0})
+    ctx = JobContext(dataset_path=_write(tmp_path / "rods.h5", phantom), outdir=tmp_path / "o")
+    with pytest.raises(DatasetError, match="its ROI or its material is probably wrong"):
+        run(ctx, params)
+
+
+def test_rules_must_name_known_materials_and_categories():
+    with pytest.raises(ValueError, match=r"rules.boxes.0.materials: unknown material"):
+        SpectralParams(calibration="c", rules={"boxes": [{"materials": ["Hyd. Peroxyde"]}]})
+    with pytest.raises(ValueError, match="unknown categories \\['thret'\\]"):
+        SpectralParams(calibration="c", rules={"threat_categories": ["thret"]})
+    custom = [{"name": "Gel X", "formula": "H2O", "density": 1.1, "category": "threat"}]
+    SpectralParams(  # a material the job itself adds is known
+        calibration="c", materials=custom, rules={"boxes": [{"materials": ["Gel X"]}]}
+    )

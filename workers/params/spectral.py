@@ -160,6 +160,26 @@ class SpectralCalibrateParams(_Reconstruction):
         description="exponent l of Zeff (eq. 27): 'self-consistent' (l = n - 1) or a number (8 = paper's tables)",
     )
 
+    @model_validator(mode="after")
+    def _distinct_references(self) -> SpectralCalibrateParams:
+        """Two references with one name, or on one ROI, fit nonsense without saying so."""
+        seen: dict[str, int] = {}
+        rois: dict[tuple[float, float, float], str] = {}
+        for k, ref in enumerate(self.references):
+            if ref.name in seen:
+                raise ValueError(
+                    f"references.{k}.name: {ref.name!r} is also reference {seen[ref.name]}"
+                )
+            seen[ref.name] = k
+            key = (float(ref.roi.center[0]), float(ref.roi.center[1]), float(ref.roi.radius))
+            if key in rois:
+                raise ValueError(
+                    f"references.{k}.roi: the same ROI as reference {rois[key]!r}; each reference "
+                    "needs its own object"
+                )
+            rois[key] = ref.name
+        return self
+
 
 class SpectralParams(_Reconstruction):
     """Reconstruct, segment and classify a bag slice; writes classification.json with the decision."""
@@ -198,6 +218,33 @@ class SpectralParams(_Reconstruction):
         if entries is not None:
             load_materials(entries)
         return entries
+
+    @model_validator(mode="after")
+    def _rules_name_known_things(self) -> SpectralParams:
+        """Box materials and threat categories must exist (a misspelt one silently weakened the
+        screening, or failed only after the reconstruction). With a ``library`` file the names
+        it adds are only known at run time, so the check waits for the job then."""
+        if self.rules is None or self.library is not None:
+            return self
+        from algorithms.spectral.library import build_library
+
+        materials, _ = build_library(self.materials)
+        names = {m.name for m in materials}
+        categories = {m.category for m in materials}
+        for k, box in enumerate(self.rules.boxes or []):
+            unknown = [n for n in box.materials or [] if n not in names]
+            if unknown:
+                raise ValueError(
+                    f"rules.boxes.{k}.materials: unknown material(s) {unknown}; known: "
+                    f"{', '.join(sorted(names))}"
+                )
+        unknown_categories = sorted(set(self.rules.threat_categories or []) - categories)
+        if unknown_categories:
+            raise ValueError(
+                f"rules.threat_categories: unknown categories {unknown_categories}; the library "
+                f"has {sorted(categories)}"
+            )
+        return self
 
 
 # parallel3d data are reconstructed at one detector row (parameter ``row``); cone3d is not offered.
