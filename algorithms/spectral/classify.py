@@ -208,6 +208,8 @@ def classify_regions(
         if reasons:
             alarms.append(f"region {label}: {'; '.join(reasons)}")
         regions.append(entry)
+    notes = _region_warnings(regions, labels, max_distance)
+    decision: dict[str, Any]
     if aborts:
         decision = {"decision": "abort", "reason": "; ".join(aborts)}
     elif alarms:
@@ -219,7 +221,41 @@ def classify_regions(
             "decision": "clear",
             "reason": f"{len(regions)} region(s), none matches a threat rule",
         }
+    decision["warnings"] = notes
     return regions, decision
+
+
+FOV_MARGIN_PIXELS = 1.5  # a region within this of the inscribed circle's edge "reaches" it
+
+
+def _region_warnings(
+    regions: list[dict[str, Any]], labels: np.ndarray, max_distance: float
+) -> list[str]:
+    """What an operator must look at even when the decision is clear: a region that matches no
+    library material (an unknown substance, or objects merged into one region), and a region
+    reaching the edge of the field of view (the circle inscribed in the grid, where the views
+    stop covering the slice: its values are unreliable, a threat there was read 16 % off)."""
+    ny, nx = labels.shape
+    yy, xx = np.mgrid[0:ny, 0:nx]
+    radius = np.hypot(yy - (ny - 1) / 2.0, xx - (nx - 1) / 2.0)
+    edge = min(ny, nx) / 2.0 - FOV_MARGIN_PIXELS
+    notes = []
+    for entry in regions:
+        label = int(entry["region"])
+        if np.any(radius[labels == label] > edge):
+            notes.append(
+                f"region {label} reaches the edge of the field of view: its values are "
+                "unreliable; rescan with the object inside"
+            )
+        match = entry["match"]
+        if not entry["alarm"] and not match["within_tolerance"]:
+            nearest = match["material"] or "none"
+            notes.append(
+                f"region {label} matches no library material (nearest {nearest} at relative "
+                f"distance {match['distance'] if match['distance'] is not None else 'n/a'}): "
+                "an unknown substance, or objects touching each other; inspect it"
+            )
+    return notes
 
 
 def _finite(value: float) -> float | None:

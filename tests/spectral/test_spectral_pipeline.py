@@ -240,3 +240,27 @@ def test_rules_must_name_known_materials_and_categories():
     SpectralParams(  # a material the job itself adds is known
         calibration="c", materials=custom, rules={"boxes": [{"materials": ["Gel X"]}]}
     )
+
+
+def test_regions_at_the_field_of_view_edge_or_unmatched_are_warned_about():
+    """A clear decision used to hide a threat read 16 % off at the edge of the field of view,
+    and a rod merged with its container (matching nothing)."""
+    from algorithms.spectral.classify import _region_warnings
+
+    labels = np.zeros((40, 40), dtype=np.int32)
+    labels[18:22, 18:22] = 1  # in the middle
+    labels[18:22, 36:40] = 2  # at the edge of the inscribed circle
+
+    def entry(k, within, alarm=False):
+        match = {
+            "material": "PMMA",
+            "category": "benign",
+            "distance": 0.07,
+            "within_tolerance": within,
+        }
+        return {"region": k, "alarm": alarm, "match": match}
+
+    notes = _region_warnings([entry(1, False), entry(2, True)], labels, 0.05)
+    assert any("region 2 reaches the edge of the field of view" in n for n in notes)
+    assert any("region 1 matches no library material (nearest PMMA" in n for n in notes)
+    assert len(notes) == 2

@@ -320,6 +320,7 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         "params": params.model_dump(mode="json", by_alias=True),
         "decision": decision["decision"],
         "reason": decision["reason"],
+        "warnings": decision.get("warnings", []),
         "regions": regions,
         "calibration": {
             "id": calibration_id,
@@ -341,6 +342,7 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
         "alarms": sum(1 for r in regions if r["alarm"]),
         "calibration_id": calibration_id,
         "seconds": seconds,
+        "warnings": [*dataset.meta.get("warnings", []), *decision.get("warnings", [])],
     }
 
 
