@@ -312,6 +312,10 @@ def _check_references(
         if row.state != "succeeded":
             raise _reference_problem(key, f"job {job_id} is {row.state}, not succeeded")
         artifact = name or default_artifact
+        if artifact != default_artifact:  # e.g. job_x/volume.h5: failed only in the worker
+            raise _reference_problem(
+                key, f"{key} names a {default_artifact} artifact, not {artifact!r}"
+            )
         if storage.artifact_path(job_id, artifact) is None:
             raise _reference_problem(key, f"job {job_id} has no artifact {artifact!r}")
 

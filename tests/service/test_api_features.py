@@ -313,11 +313,11 @@ def test_reference_ids_resolve_to_artifacts(
     with pytest.raises(ValueError, match="not a succeeded job"):
         resolve("job_unknown")
     me = Principal("local", frozenset({"read", "submit"}))
-    _check_references({"calibration": f"{job['id']}/run.json"}, me, store, storage)
     for bad, why in (
         ("job_unknown", "no job"),
         (job["id"], "no artifact 'calibration.json'"),  # a job that wrote no calibration
-        (f"{job['id']}/../../datasets", "no artifact"),
+        (f"{job['id']}/run.json", "names a calibration.json artifact, not 'run.json'"),
+        (f"{job['id']}/../../datasets", "names a calibration.json artifact"),
         ("/etc/passwd", "takes a job id"),
     ):
         with pytest.raises(Problem) as err:
