@@ -160,6 +160,14 @@ class SpectralCalibrateParams(_Reconstruction):
         description="exponent l of Zeff (eq. 27): 'self-consistent' (l = n - 1) or a number (8 = paper's tables)",
     )
 
+    @field_validator("zeff_exponent", mode="before")
+    @classmethod
+    def _number_or_keyword(cls, value: Any) -> Any:
+        """One clear error instead of one per branch of the union."""
+        if isinstance(value, str) and value != "self-consistent":
+            raise ValueError(f"must be a number in (0, 20] or 'self-consistent', not {value!r}")
+        return value
+
     @model_validator(mode="after")
     def _distinct_references(self) -> SpectralCalibrateParams:
         """Two references with one name, or on one ROI, fit nonsense without saying so."""
