@@ -303,16 +303,32 @@ def test_multipart_cut_off_before_its_closing_boundary_is_400(
     assert client.post("/v1/datasets", content=whole, headers=headers).status_code == 201
 
 
-def test_two_file_parts_are_422_and_nothing_stored(
-    client: TestClient, settings: Settings, tmp_path: Path
+@pytest.mark.parametrize(
+    ("second_field", "data", "needle", "field"),
+    [
+        # two files: which one was meant is unknowable
+        ("file", {}, "given more than once", "file"),
+        # an unknown field is refused before it is read (extra parts grew memory)
+        (None, {"extra0": "x" * 1000}, "unknown form field 'extra0'", "extra0"),
+    ],
+)
+def test_bad_multipart_forms_are_422_and_nothing_stored(
+    client: TestClient,
+    settings: Settings,
+    tmp_path: Path,
+    second_field: str | None,
+    data: dict[str, str],
+    needle: str,
+    field: str,
 ) -> None:
     first, second = write_dx(tmp_path / "a.h5"), write_dx(tmp_path / "b.h5", seed=1)
     with open(first, "rb") as fa, open(second, "rb") as fb:
-        response = client.post(
-            "/v1/datasets", files=[("file", ("a.h5", fa)), ("file", ("b.h5", fb))]
-        )
-    body = assert_problem(response, 422, "given more than once")
-    assert body["errors"][0]["field"] == "file"
+        files = [("file", ("a.h5", fa))]
+        if second_field:
+            files.append((second_field, ("b.h5", fb)))
+        response = client.post("/v1/datasets", files=files, data=data)
+    body = assert_problem(response, 422, needle)
+    assert body["errors"][0]["field"] == field
     assert_nothing_stored(client, settings)
 
 
@@ -638,19 +654,6 @@ def test_json_bodies_are_bounded_before_anything_reads_them(
     assert_problem(disguised, 413, "larger than")
     small = client.post("/v1/jobs", json={"dataset_id": "ds_missing", "algorithm": "fbp"})
     assert small.status_code == 404 or small.status_code == 422, small.text
-
-
-def test_unknown_multipart_fields_are_refused_before_they_are_read(
-    client: TestClient, settings: Settings, tmp_path: Path
-) -> None:
-    path = write_dx(tmp_path / "f.h5")
-    with open(path, "rb") as fh:
-        response = client.post(
-            "/v1/datasets", files={"file": ("f.h5", fh)}, data={"extra0": "x" * 1000}
-        )
-    body = assert_problem(response, 422, "unknown form field 'extra0'")
-    assert body["errors"][0]["field"] == "extra0"
-    assert_nothing_stored(client, settings)
 
 
 def test_listings_default_to_the_deployments_page_limit_when_smaller(
