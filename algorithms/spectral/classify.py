@@ -209,6 +209,13 @@ def classify_regions(
             alarms.append(f"region {label}: {'; '.join(reasons)}")
         regions.append(entry)
     notes = _region_warnings(regions, labels, max_distance)
+    notes += [
+        f"alarm box {box.get('name', 'unnamed')!r} is drawn for Zeff exponent "
+        f"{box.get('zeff_exponent')}, the calibration uses {calibration.zeff_exponent:.3g}: it "
+        "was not applied"
+        for box, bounds in boxes
+        if bounds is None
+    ]
     decision: dict[str, Any]
     if aborts:
         decision = {"decision": "abort", "reason": "; ".join(aborts)}

@@ -264,3 +264,16 @@ def test_regions_at_the_field_of_view_edge_or_unmatched_are_warned_about():
     assert any("region 2 reaches the edge of the field of view" in n for n in notes)
     assert any("region 1 matches no library material (nearest PMMA" in n for n in notes)
     assert len(notes) == 2
+
+
+def test_a_box_for_another_zeff_convention_is_named_not_silently_skipped(
+    calibration_file, tmp_path
+):
+    cal_path, _ = calibration_file
+    data = _write(tmp_path / "bag.h5", _phantom(BAG))
+    box = {"name": "paper table", "rho_e": [0.5, 0.6], "z_eff": [7.0, 8.0], "zeff_exponent": 8.0}
+    params = SpectralParams(
+        calibration=str(cal_path), iterations=60, rules={"boxes": [box]}, **{"lambda": 2.0}
+    )
+    summary = run(JobContext(dataset_path=data, outdir=tmp_path / "o"), params)
+    assert any("'paper table' is drawn for Zeff exponent 8.0" in w for w in summary["warnings"])
