@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service import body_limit, errors
+from service import body_limit, errors, head
 from service.routers import algorithms, datasets, health, jobs, uploads
 from workers.settings import Settings
 from workers.storage import Storage
@@ -53,6 +53,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.storage = Storage(settings.data_dir)
     errors.install(app)
     body_limit.install(app, settings.max_json_bytes, settings.upload_idle_timeout_s)
+    head.install(app)
     for module in (health, algorithms, datasets, uploads, jobs):
         app.include_router(module.router)
     return app

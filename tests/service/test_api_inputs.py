@@ -835,3 +835,13 @@ def test_spectral_default_iterations_are_planned_from_the_view_count() -> None:
     assert params.iterations_to_run(None) is None  # unknown view count: nothing to bound
     explicit = SpectralParams.model_validate({"calibration": "job_x", "iterations": 30})
     assert explicit.iterations_to_run(7) == 30
+
+
+def test_head_on_json_resources_gives_the_headers_of_get(
+    client: TestClient, dataset: dict[str, Any]
+) -> None:
+    for path in ("/v1/jobs", "/v1/datasets", f"/v1/datasets/{dataset['id']}", "/healthz"):
+        get, head = client.get(path), client.head(path)
+        assert head.status_code == get.status_code == 200, path
+        assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"]
+    assert client.head("/v1/datasets/ds_missing").status_code == 404
