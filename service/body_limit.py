@@ -27,6 +27,13 @@ def _content_type(scope: Scope) -> str:
     return ""
 
 
+def _header(scope: Scope, name: bytes) -> str:
+    for key, value in scope.get("headers", []):
+        if key == name:
+            return value.decode("latin-1")
+    return ""
+
+
 def _declared_length(scope: Scope) -> int | None:
     for name, value in scope.get("headers", []):
         if name == b"content-length":
@@ -49,6 +56,16 @@ class BodyLimit:
         self.app, self.limit, self.idle_timeout_s = app, limit, idle_timeout_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        coding = _header(scope, b"content-encoding").strip().lower()
+        if scope["type"] == "http" and coding not in ("", "identity"):
+            # RFC 9110 §8.4: a coding the server does not apply is 415, not a misread body
+            await self._answer(
+                scope,
+                send,
+                415,
+                f"Content-Encoding {coding!r} is not supported: send the body as is",
+            )
+            return
         if scope["type"] != "http" or _is_upload(scope):
             await self.app(scope, receive, send)
             return
@@ -92,7 +109,9 @@ class BodyLimit:
         await self.app(scope, _replay(chunks, None, receive), send)
 
     async def _answer(self, scope: Scope, send: Send, status: int, detail: str) -> None:
-        title = {413: "Content Too Large", 408: "Request Timeout"}[status]
+        title = {413: "Content Too Large", 408: "Request Timeout", 415: "Unsupported Media Type"}[
+            status
+        ]
         body = json.dumps(
             {
                 "type": "about:blank",

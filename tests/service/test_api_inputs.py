@@ -845,3 +845,18 @@ def test_head_on_json_resources_gives_the_headers_of_get(
         assert head.status_code == get.status_code == 200, path
         assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"]
     assert client.head("/v1/datasets/ds_missing").status_code == 404
+
+
+def test_an_encoded_body_is_415_not_misread(client: TestClient, tmp_path: Path) -> None:
+    import gzip
+
+    raw = write_dx(tmp_path / "g.h5").read_bytes()
+    headers = {"content-type": "application/x-hdf5", "content-encoding": "gzip"}
+    response = client.post("/v1/datasets", content=gzip.compress(raw), headers=headers)
+    assert_problem(response, 415, "Content-Encoding 'gzip' is not supported")
+    job = client.post(
+        "/v1/jobs",
+        content=gzip.compress(b'{"dataset_id": "x", "algorithm": "fbp"}'),
+        headers={"content-type": "application/json", "content-encoding": "gzip"},
+    )
+    assert_problem(job, 415, "Content-Encoding")
