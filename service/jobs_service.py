@@ -120,7 +120,7 @@ def submit_job(
         parse_geometry_field(body.geometry)  # a broken override is named before it is compared
     effective = body.geometry if isinstance(body.geometry, dict) else (dataset.geometry or {})
     mismatch = entry.mismatch(
-        str(dataset.shape.get("kind", "projections")), str(effective.get("type", ""))
+        str(dataset.shape.get("kind", "projections")), str(effective.get("type", "")), effective
     )
     if mismatch is not None:
         field, message = mismatch

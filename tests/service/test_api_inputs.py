@@ -860,3 +860,18 @@ def test_an_encoded_body_is_415_not_misread(client: TestClient, tmp_path: Path) 
         headers={"content-type": "application/json", "content-encoding": "gzip"},
     )
     assert_problem(job, 415, "Content-Encoding")
+
+
+def test_dalm_on_non_square_pixels_is_refused_at_submission(
+    client: TestClient, tmp_path: Path
+) -> None:
+    geometry = geometry_2d() | {"volume": {"shape": [16, 32], "voxel_size": [1.0, 0.5]}}
+    with open(write_dx(tmp_path / "a.h5"), "rb") as fh:
+        dataset = client.post(
+            "/v1/datasets", files={"file": ("a.h5", fh)}, data={"geometry": json.dumps(geometry)}
+        ).json()
+    body = {"dataset_id": dataset["id"], "algorithm": "dalm", "params": {}}
+    refused = assert_problem(client.post("/v1/jobs", json=body), 422, "dalm needs square pixels")
+    assert refused["errors"][0]["field"] == "dataset_id"
+    body["algorithm"] = "tv"  # any voxel size
+    assert client.post("/v1/jobs", json=body).status_code == 202

@@ -121,9 +121,14 @@ class AlgorithmEntry:
     # routed to the gpu queue for device=cuda, where a deployment without GPU workers would
     # leave them queued.
     uses_device: bool = True
+    # True when the pipeline needs equal in-plane voxel sizes (DALM's mesh rasteriser).
+    square_pixels: bool = False
 
-    def mismatch(self, kind: str, geometry_type: str) -> tuple[str, str] | None:
-        """Why data of ``kind`` with a ``geometry_type`` geometry cannot run: (field, message)."""
+    def mismatch(
+        self, kind: str, geometry_type: str, geometry: dict[str, Any] | None = None
+    ) -> tuple[str, str] | None:
+        """Why data of ``kind`` with a ``geometry_type`` geometry (its JSON when known) cannot
+        run: (field, message)."""
         if (self.input_kind == "spectral") != (kind == "spectral"):
             return "dataset_id", f"{self.name} needs {self.input_kind} data, not {kind} data"
         if geometry_type not in self.geometry_types:
@@ -131,4 +136,9 @@ class AlgorithmEntry:
                 f"{self.name} accepts {', '.join(self.geometry_types)} geometries, "
                 f"not {geometry_type}"
             )
+        voxel = ((geometry or {}).get("volume") or {}).get("voxel_size")
+        if self.square_pixels and isinstance(voxel, list) and len(voxel) >= 2:
+            in_plane = [float(v) for v in voxel[-2:]]
+            if abs(in_plane[0] - in_plane[1]) > 1e-9 * max(in_plane):
+                return "geometry", f"{self.name} needs square pixels, got volume voxel_size {voxel}"
         return None

@@ -65,6 +65,7 @@ ENTRIES = [
         name="dalm",
         version=VERSION,
         uses_device=False,
+        square_pixels=True,
         summary="DALM: multi-material 2D segmentation from the sinogram with topology changes",
         params=DALMParams,
         pipeline="workers.pipelines.dalm:run",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams, StrictParams
 
@@ -227,32 +227,37 @@ class SpectralParams(_Reconstruction):
             load_materials(entries)
         return entries
 
-    @model_validator(mode="after")
-    def _rules_name_known_things(self) -> SpectralParams:
+    @field_validator("rules")
+    @classmethod
+    def _rules_name_known_things(
+        cls, rules: AlarmRules | None, info: ValidationInfo
+    ) -> AlarmRules | None:
         """Box materials and threat categories must exist (a misspelt one silently weakened the
         screening, or failed only after the reconstruction). With a ``library`` file the names
-        it adds are only known at run time, so the check waits for the job then."""
-        if self.rules is None or self.library is not None:
-            return self
+        it adds are only known at run time, so the check waits for the job then. (A field
+        validator, so the error names ``params.rules``; ``materials`` and ``library`` are
+        declared before ``rules`` and validated first.)"""
+        if rules is None or info.data.get("library") is not None:
+            return rules
         from algorithms.spectral.library import build_library
 
-        materials, _ = build_library(self.materials)
+        materials, _ = build_library(info.data.get("materials"))
         names = {m.name for m in materials}
         categories = {m.category for m in materials}
-        for k, box in enumerate(self.rules.boxes or []):
+        for k, box in enumerate(rules.boxes or []):
             unknown = [n for n in box.materials or [] if n not in names]
             if unknown:
                 raise ValueError(
                     f"rules.boxes.{k}.materials: unknown material(s) {unknown}; known: "
                     f"{', '.join(sorted(names))}"
                 )
-        unknown_categories = sorted(set(self.rules.threat_categories or []) - categories)
+        unknown_categories = sorted(set(rules.threat_categories or []) - categories)
         if unknown_categories:
             raise ValueError(
                 f"rules.threat_categories: unknown categories {unknown_categories}; the library "
                 f"has {sorted(categories)}"
             )
-        return self
+        return rules
 
 
 # parallel3d data are reconstructed at one detector row (parameter ``row``); cone3d is not offered.
