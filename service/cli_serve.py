@@ -34,8 +34,16 @@ def _settings(args: argparse.Namespace) -> Any:
         # one line naming the environment variable, not pydantic's multi-line report
         first = exc.errors()[0]
         field = str(first["loc"][0]) if first.get("loc") else "settings"
+        # name the option when the value came from the command line, else the variable
+        options = {
+            "broker_url": "--broker",
+            "database_url": "--database",
+            "local_workers": "--workers",
+        }
+        option = options.get(field, f"--{field.replace('_', '-')}")
+        origin = option if field in overrides else f"TOMOSEG_{field.upper()}"
         raise ValueError(
-            f"bad setting TOMOSEG_{field.upper()}: {first.get('msg')}"
+            f"bad setting {origin}: {first.get('msg')}"
             + (f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else "")
         ) from None
 

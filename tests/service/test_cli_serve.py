@@ -133,7 +133,7 @@ def test_serve_port_out_of_range_is_2_and_a_taken_port_is_1_before_any_banner(
     for port in ("99999", "0"):
         args = build_parser().parse_args(["serve", "--port", port, "--data-dir", str(tmp_path)])
         assert args.func(args) == 2
-        assert "TOMOSEG_PORT" in capsys.readouterr().err
+        assert "bad setting --port" in capsys.readouterr().err  # the option, as it was given
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
