@@ -10,6 +10,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 PROBLEM = "application/problem+json"
 TUS_PREFIX, TUS_RESUMABLE = "/v1/uploads", "1.0.0"
@@ -115,14 +116,28 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        return problem_response(
-            exc.status_code, str(exc.detail), request, headers=getattr(exc, "headers", None)
-        )
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:
+            headers["Allow"] = allowed_methods(app, request) or headers.get("Allow", "")
+        return problem_response(exc.status_code, str(exc.detail), request, headers=headers)
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unhandled error on %s", request.url.path)
         return problem_response(500, "internal error; see the server log", request)
+
+
+def allowed_methods(app: FastAPI, request: Request) -> str:
+    """Every method of every route on this path: Starlette's 405 names the first route's only."""
+    methods = {
+        method
+        for method in ("DELETE", "GET", "HEAD", "OPTIONS", "PATCH", "POST", "PUT")
+        for route in app.router.routes
+        if route.matches({**request.scope, "method": method})[0] == Match.FULL
+    }
+    if "GET" in methods and not request.url.path.endswith("/events"):
+        methods.add("HEAD")  # service.head answers HEAD on GET resources
+    return ", ".join(sorted(methods))
 
 
 def remove_or_503(remove: Callable[[], None], what: str) -> None:

@@ -8,7 +8,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service import body_limit, errors, head
+from service import body_limit, errors, head, pagination
 from service.routers import algorithms, datasets, health, jobs, uploads
 from workers.settings import Settings
 from workers.storage import Storage
@@ -56,4 +56,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     head.install(app)
     for module in (health, algorithms, datasets, uploads, jobs):
         app.include_router(module.router)
+    pagination.document_page_size(app, settings.max_page_size)
     return app

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import Query
+from fastapi import FastAPI, Query
 
 from service.errors import Problem
 from service.settings import Settings
 
-PageSize = Annotated[int | None, Query(ge=1, le=1000)]
+PageSize = Annotated[int | None, Query(ge=1)]  # the maximum is the deployment's (below)
 PageToken = Annotated[str | None, Query(max_length=500)]
 
 
@@ -33,3 +33,23 @@ def check_page_size(settings: Settings, page_size: int | None) -> int:
 def invalid_page_token(exc: Exception) -> Problem:
     """The 400 answer for a page token that does not decode."""
     return Problem(400, str(exc), errors=[{"field": "page_token", "message": "invalid"}])
+
+
+def document_page_size(app: FastAPI, maximum: int) -> None:
+    """Make the OpenAPI schema state this deployment's ``max_page_size`` on every listing."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build()
+            for operations in schema.get("paths", {}).values():
+                for operation in operations.values():
+                    for parameter in operation.get("parameters", []):
+                        if parameter.get("name") == "page_size":
+                            for option in parameter["schema"].get("anyOf", [parameter["schema"]]):
+                                if option.get("type") == "integer":
+                                    option["maximum"] = maximum
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

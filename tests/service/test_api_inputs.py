@@ -670,6 +670,16 @@ def test_listings_default_to_the_deployments_page_limit_when_smaller(
         assert page.json()["next_page_token"]
         assert client.get("/v1/jobs").status_code == 200
         assert_problem(client.get("/v1/jobs", params={"page_size": 4}), 422, "at most 3")
+        parameters = client.get("/openapi.json").json()["paths"]["/v1/jobs"]["get"]["parameters"]
+        (page_size,) = [p["schema"] for p in parameters if p["name"] == "page_size"]
+        assert {"type": "integer", "minimum": 1, "maximum": 3} in page_size["anyOf"]
+
+
+def test_a_deployment_may_allow_pages_above_1000(settings: Settings, tmp_path: Path) -> None:
+    from service.main import create_app
+
+    with TestClient(create_app(settings.model_copy(update={"max_page_size": 5000}))) as client:
+        assert client.get("/v1/jobs", params={"page_size": 2000}).status_code == 200
 
 
 def test_iteration_limit_covers_a_presets_iterations(settings: Settings, tmp_path: Path) -> None:
@@ -845,6 +855,13 @@ def test_head_on_json_resources_gives_the_headers_of_get(
         assert head.status_code == get.status_code == 200, path
         assert head.content == b"" and head.headers["content-type"] == get.headers["content-type"]
     assert client.head("/v1/datasets/ds_missing").status_code == 404
+
+
+def test_405_allow_lists_every_method_of_the_path(client: TestClient) -> None:
+    response = client.put("/v1/jobs/job_x")
+    assert_problem(response, 405, "")
+    assert response.headers["allow"] == "DELETE, GET, HEAD"
+    assert client.put("/v1/datasets").headers["allow"] == "GET, HEAD, POST"
 
 
 def test_an_encoded_body_is_415_not_misread(client: TestClient, tmp_path: Path) -> None:
