@@ -21,6 +21,7 @@ from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D,
 from algorithms.io.gltf import metres_per_unit  # numpy only; trimesh is imported when writing
 
 MAX_ANGLES = 100_000
+MAX_ANGLE_DEG = 1e6  # a few thousand turns: larger values are a unit or typing mistake
 MAX_DET = 65_536
 
 
@@ -136,6 +137,8 @@ class GeometrySpec(BaseModel):
             raise ValueError(f"at most {MAX_ANGLES} angles")
         if not all(math.isfinite(a) for a in angles):
             raise ValueError("angles_deg must be finite")
+        if max(abs(a) for a in angles) > MAX_ANGLE_DEG:
+            raise ValueError(f"angles_deg must lie within ±{MAX_ANGLE_DEG:g} degrees")
         if self.volume is not None and len(self.volume.shape) != (3 if is3d else 2):
             raise ValueError(f"volume.shape must have {3 if is3d else 2} entries for {self.type}")
         if isinstance(self.center_offset, float) and not math.isfinite(self.center_offset):

@@ -13,7 +13,7 @@ from service.errors import Problem
 from service.inspection import InvalidDataset, inspect_file
 from service.schemas import DatasetPublic
 from workers.settings import Settings
-from workers.storage import Storage, sha256_file
+from workers.storage import Storage, file_identity, sha256_file
 from workers.store import DatasetRow, Store, as_utc, new_id
 
 
@@ -24,6 +24,12 @@ def parse_geometry_field(raw: str | dict[str, Any] | None) -> dict[str, Any] | N
     if isinstance(raw, str):
         try:
             raw = json.loads(raw)
+        except RecursionError:
+            raise Problem(
+                422,
+                "geometry is nested too deeply to be a geometry",
+                errors=[{"field": "geometry", "message": "nested too deeply"}],
+            ) from None
         except json.JSONDecodeError as exc:
             raise Problem(
                 422,
@@ -116,6 +122,7 @@ async def finalize_dataset(
             "shape": info["shape"],
             "kind": info.get("kind", "projections"),
             "warnings": info.get("warnings", []),
+            "file": file_identity(path),
         },
         dtype=info["dtype"],
         size=size,

@@ -11,7 +11,6 @@ from typing import Any
 
 HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
 NPY_SIGNATURE = b"\x93NUMPY"
-FINITE_CHUNK_ELEMENTS = 4 * 1024 * 1024
 
 
 class InvalidDataset(ValueError):
@@ -54,54 +53,62 @@ def _check_dims(shape: tuple[int, ...], max_elements: int, max_dimension: int) -
 
 
 def _check_finite(data: Any, frames: Any = None, name: str = "data") -> None:
-    """Every value finite, read in blocks of whole projections into one reused buffer; only the
-    ``frames`` a reader uses when given (NXtomo: not the invalid or alignment frames).
-
-    A float64 sum is NaN or Inf exactly when a value is (float32 values cannot overflow it),
-    so the common case costs one pass without a boolean temporary.
-    """
+    """Every value finite (float data), every chunk readable (any data: a corrupt chunk or a
+    failed checksum shows here, not in a job), read in bounded blocks of whole projections or
+    rows of one; only the ``frames`` a reader uses when given (NXtomo: not invalid frames)."""
     import numpy as np
+
+    from algorithms.io.blocks import first_non_finite, read_all
 
     if data.ndim == 0:
         raise InvalidDataset("data is a scalar, expected (angles, rows, cols)")
-    if np.dtype(data.dtype).kind != "f" or data.shape[0] == 0:
+    if data.shape[0] == 0:
         return
-    index = np.arange(data.shape[0]) if frames is None else np.asarray(frames, dtype=np.int64)
-    frame = max(1, int(np.prod(data.shape[1:])))
-    step = max(1, FINITE_CHUNK_ELEMENTS // frame)
-    for start in range(0, len(index), step):
-        chunk = index[start : start + step]
-        lo, hi = int(chunk[0]), int(chunk[-1]) + 1
-        contiguous = hi - lo == len(chunk)
-        block = np.asarray(data[lo:hi] if contiguous else data[chunk])
-        if not np.isfinite(block.sum(dtype=np.float64)):
-            bad = np.argwhere(~np.isfinite(block))[0]
-            where = [int(chunk[int(bad[0])]), *map(int, bad[1:])]
-            raise InvalidDataset(f"{name} contains NaN or Inf (first at index {where})")
+    index = None if frames is None else np.asarray(frames, dtype=np.int64)
+    if index is not None and index.size == 0:
+        return
+    if np.dtype(data.dtype).kind != "f":
+        read_all(data, index)
+        return
+    where = first_non_finite(data, index)
+    if where is not None:
+        raise InvalidDataset(f"{name} contains NaN or Inf (first at index {where})")
 
 
 def check_references(path: Path, roots: list[Path] | None) -> None:
     """HDF5 external links, virtual datasets and external storage name other files: refused in
     uploads (``roots`` None: a client must not make the server read its files), and allowed in
     registrations only when every target lies under an allowed root (403 otherwise)."""
-    from algorithms.io.h5refs import references_outside
+    from algorithms.io.h5refs import VirtualCycle, unsafe_references
 
     try:
-        outside = references_outside(path, roots or [])
+        unsafe = unsafe_references(path, roots or [])
+    except VirtualCycle as exc:
+        raise InvalidDataset(str(exc)) from exc
     except (OSError, KeyError, RuntimeError) as exc:
         raise InvalidDataset(f"unreadable or truncated HDF5 file: {exc}") from exc
-    if not outside:
+    if not unsafe:
         return
-    ref = outside[0]
+    ref = unsafe[0].reference
     if roots is None:
         raise InvalidDataset(
             f"{ref.where} is an HDF5 {ref.kind} to another file ({ref.target.name}); an upload "
             "must hold its own data (register the files from a shared path instead)"
         )
-    raise InvalidDataset(
-        f"{ref.where} is an HDF5 {ref.kind} to {ref.target}, outside the allowed roots",
-        status=403,
-    )
+    raise InvalidDataset(f"{ref.where} is an HDF5 {ref.kind} {unsafe[0].reason}", status=403)
+
+
+def check_side_file(side: Path, roots: list[Path]) -> None:
+    """A registered ``.npy``'s geometry JSON follows the registration rule: inside the roots,
+    links resolved (403 otherwise)."""
+    try:
+        real = side.resolve(strict=True)
+    except (OSError, RuntimeError):
+        raise InvalidDataset(f"{side.name} (the geometry beside the .npy) cannot be read") from None
+    if not any(real.is_relative_to(Path(root).resolve()) for root in roots):
+        raise InvalidDataset(
+            f"{side.name} (the geometry beside the .npy) is outside the allowed roots", status=403
+        )
 
 
 def inspect_file(
@@ -121,11 +128,15 @@ def inspect_file(
     allowed roots for registrations). Raises InvalidDataset (422, 403, or 415 for a file that is
     neither HDF5 nor .npy).
     """
+    from algorithms.io.datasets import geometry_side_file
+
     fmt = sniff_format(path)
     if fmt == "hdf5":
         check_references(path, reference_roots)
-    sides = (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json"))
-    if fmt == "npy" and geometry is None and not any(side.exists() for side in sides):
+    side = geometry_side_file(path) if fmt == "npy" else None
+    if side is not None and reference_roots is not None:
+        check_side_file(side, reference_roots)
+    if fmt == "npy" and geometry is None and side is None:
         # an upload has no side file (a registered file may): the geometry comes with the request
         raise InvalidDataset(
             "a .npy upload needs its geometry: the multipart field 'geometry', the X-Geometry "
@@ -134,12 +145,19 @@ def inspect_file(
     _precheck(path, fmt, max_elements, max_dimension)
     from algorithms.io.datasets import DatasetError, inspect_dataset
 
+    from pydantic import ValidationError
+
     try:
         info = inspect_dataset(path, geometry, max_bytes=max_elements * 8)
     except DatasetError as exc:
         raise InvalidDataset(str(exc)) from exc
-    except ValueError as exc:  # a geometry the schema rejects
+    except ValidationError as exc:  # a geometry the schema rejects
         raise InvalidDataset(f"invalid geometry: {exc}") from exc
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+        raise InvalidDataset(f"unusable file: {exc}") from exc
+    except MemoryError:
+        raise InvalidDataset("the file declares more data than the server can read") from None
+    check_volume_size(info["geometry"], max_elements)
     return {
         "format": info["format"],
         "shape": list(info["shape"]),
@@ -148,6 +166,19 @@ def inspect_file(
         "kind": info.get("kind", "projections"),
         "warnings": list(info.get("warnings", [])),
     }
+
+
+def check_volume_size(geometry: dict[str, Any], max_elements: int) -> None:
+    """An explicit reconstruction grid is bounded like the data (``max_array_elements``); the
+    default grid follows the detector, which the data's own bound already limits."""
+    shape = (geometry.get("volume") or {}).get("shape") or []
+    elements = 1
+    for n in shape:
+        elements *= int(n)
+    if elements > max_elements:
+        raise InvalidDataset(
+            f"volume.shape {list(shape)} has {elements} voxels; at most {max_elements}"
+        )
 
 
 def check_geometry(
@@ -171,7 +202,7 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
     if fmt == "npy":
         try:
             data = np.load(path, mmap_mode="r", allow_pickle=False)
-        except ValueError as exc:
+        except (ValueError, OverflowError, OSError) as exc:
             raise InvalidDataset(f"unreadable .npy file: {exc}") from exc
         _check_dims(data.shape, max_elements, max_dimension)
         _check_finite(data)
@@ -187,9 +218,15 @@ def _precheck(path: Path, fmt: str, max_elements: int, max_dimension: int) -> No
     with fh:
         try:
             dset = projection_dataset(fh)
+            if dset.shape is None:
+                raise InvalidDataset(f"{dset.name} has an empty (null) dataspace")
             _check_dims(dset.shape, max_elements, max_dimension)
             if dset.dtype.kind not in "fiu":
                 raise InvalidDataset(f"dtype {dset.dtype} is not numeric")
+            for field in ("exchange/data_white", "exchange/data_dark"):
+                ref = fh.get(field)
+                if isinstance(ref, h5py.Dataset) and ref.shape is not None:
+                    _check_dims(ref.shape, max_elements, max_dimension)
             _check_finite(dset, frames_read(fh), name=dset.name)
         except DatasetError as exc:
             raise InvalidDataset(str(exc)) from exc

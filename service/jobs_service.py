@@ -141,10 +141,11 @@ def submit_job(
         from pathlib import Path
 
         from service.datasets_service import parse_geometry_field
-        from service.inspection import InvalidDataset, check_geometry
+        from service.inspection import InvalidDataset, check_geometry, check_volume_size
 
         parse_geometry_field(geometry)
         try:
+            check_volume_size(geometry, settings.max_array_elements)
             check_geometry(Path(dataset.path), geometry, dataset.format, dataset.shape["shape"])
         except InvalidDataset as exc:
             raise Problem(

@@ -17,7 +17,7 @@ from typing import Any
 from workers.jobs import JobOutcome, error_record
 from workers.registry import find
 from workers.settings import Settings
-from workers.storage import Storage
+from workers.storage import Storage, file_identity
 from workers.store import FINAL_STATES, DatasetRow, JobRow, Store
 
 log = logging.getLogger(__name__)
@@ -121,26 +121,45 @@ def _check_dataset_file(dataset: DatasetRow, settings: Settings) -> None:
     """The file is still the one validated: same size, and (HDF5) no reference to files outside
     what it may read. A registered file stays under its owner's control after registration."""
     path = Path(dataset.path)
+    how = "registered" if dataset.registered else "uploaded"
     try:
         size = path.stat().st_size
-    except OSError:
+        real = path.resolve(strict=True)
+    except (OSError, RuntimeError):
         raise ValueError(f"the dataset file {path.name} does not exist any more") from None
     if size != dataset.size:
         raise ValueError(
-            f"the dataset file {path.name} changed since it was "
-            f"{'registered' if dataset.registered else 'uploaded'} ({dataset.size} bytes then, "
-            f"{size} now); register or upload it again"
+            f"the dataset file {path.name} changed since it was {how} ({dataset.size} bytes "
+            f"then, {size} now); register or upload it again"
         )
+    if dataset.registered and real != path:  # registrations store the real path
+        raise ValueError(
+            f"the dataset file {path.name} was replaced by a link (to {real.name}) since it was "
+            f"{how}; register the file it should be again"
+        )
+    recorded = dataset.shape.get("file")  # registrations only: uploads are the service's own
+    if dataset.registered and isinstance(recorded, dict) and recorded != file_identity(path):
+        raise ValueError(
+            f"the dataset file {path.name} was rewritten since it was {how} (its inode or "
+            "modification time changed); register or upload it again"
+        )
+    if dataset.format == "npy" and dataset.registered:
+        from algorithms.io.datasets import geometry_side_file
+
+        side = geometry_side_file(path)
+        roots = [Path(root).resolve() for root in settings.allowed_roots]
+        if side is not None and not any(side.resolve().is_relative_to(r) for r in roots):
+            raise ValueError(
+                f"{side.name} (the geometry beside the .npy) is outside the allowed roots"
+            )
     if dataset.format != "npy":
-        from algorithms.io.h5refs import references_outside
+        from algorithms.io.h5refs import unsafe_references
 
         roots = list(settings.allowed_roots) if dataset.registered else []
-        outside = references_outside(path, roots)
-        if outside:
-            ref = outside[0]
-            raise ValueError(
-                f"{ref.where} is an HDF5 {ref.kind} to a file outside the allowed roots"
-            )
+        unsafe = unsafe_references(path, roots)  # VirtualCycle is a ValueError too
+        if unsafe:
+            ref = unsafe[0].reference
+            raise ValueError(f"{ref.where} is an HDF5 {ref.kind} {unsafe[0].reason}")
 
 
 def run_job(job_id: str, settings: Settings) -> JobOutcome:

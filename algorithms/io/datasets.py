@@ -33,6 +33,7 @@ import numpy as np
 
 from algorithms.geometry import Cone3D, Geometry, Parallel3D, VolumeGrid
 from algorithms.geometry_schema import GeometrySpec, geometry_to_json, parse_geometry
+from algorithms.io.blocks import BLOCK_ELEMENTS, first_non_finite
 
 PathLike = str | os.PathLike[str]
 DatasetKind = Literal["projections", "spectral"]
@@ -40,6 +41,9 @@ DatasetKind = Literal["projections", "spectral"]
 DEFAULT_MAX_BYTES = 8 * 1024**3
 MAX_BYTES_ENV = "TOMOSEG_MAX_DATASET_BYTES"
 SUPPORTED_KINDS = "fiu"  # float, signed and unsigned integers (numpy dtype.kind)
+MAX_LIST_VALUES = 1_000_000  # angles, energies, image keys: one value per frame at most
+MAX_FIELD_FRAMES = 65_536  # flat or dark frames in one stack (a declared shape costs nothing)
+MAX_SIDE_BYTES = 1024 * 1024  # a geometry JSON beside a .npy (as the API's geometry field)
 # flats/darks up to this (read as float64) are checked whole by inspect_dataset
 INSPECT_FIELD_BYTES = 64 * 1024**2
 SIZE_UNITS = (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3))
@@ -104,6 +108,7 @@ class _Source:
     angle_name: str = "angles"  # where angles_deg came from, for messages
     angle_units_given: bool = True  # False: the angle dataset had no ``units`` attribute
     notes: tuple[str, ...] = ()  # warnings found while opening (e.g. several NXtomo entries)
+    geometry_where: str = ""  # where geometry_in_file came from, for messages
 
 
 def _format_bytes(n: int) -> str:
@@ -136,6 +141,8 @@ def _read_numbers(ds: Any, name: str, unit: str) -> np.ndarray:
     """``ds`` as a 1D float64 array; strings or compound data are a DatasetError, not a ValueError."""
     if not isinstance(ds, h5py.Dataset):
         raise DatasetError(f"{name} is not a dataset")
+    if ds.size is None or ds.size > MAX_LIST_VALUES:  # checked before reading: declared is free
+        raise DatasetError(f"{name} holds {ds.size} values; at most {MAX_LIST_VALUES}")
     raw = np.asarray(ds[()])
     if raw.dtype.kind not in SUPPORTED_KINDS:
         raise DatasetError(f"{name} must hold numbers ({unit}), got dtype {raw.dtype}")
@@ -176,6 +183,8 @@ def _read_geometry_attr(f: h5py.File) -> dict[str, Any] | DatasetError | None:
         parsed = json.loads(str(raw))
     except json.JSONDecodeError as exc:
         return DatasetError(f"/tomoseg/geometry is not valid JSON: {exc}")
+    except RecursionError:
+        return DatasetError("/tomoseg/geometry is nested too deeply to be a geometry")
     if not isinstance(parsed, dict):
         return DatasetError("/tomoseg/geometry must hold a JSON object")
     return parsed
@@ -256,7 +265,8 @@ def frames_read(f: h5py.File) -> np.ndarray | None:
     entry = _find_nxtomo_entry(f)
     if entry is None:
         return None
-    keys = np.asarray(_nx_get(entry, "image_key", None)[()]).astype(np.int64).ravel()
+    keys_ds = _nx_get(entry, "image_key", None)
+    keys = _read_numbers(keys_ds, str(keys_ds.name), "image keys").astype(np.int64)
     return np.nonzero(np.isin(keys, (0, 1, 2)))[0]
 
 
@@ -292,17 +302,36 @@ def _open_npy(path: Path) -> _Source:
         arr = np.load(path, mmap_mode="r", allow_pickle=False)
     except (ValueError, OSError) as exc:
         raise DatasetError(f"{path.name} is not a readable .npy array ({exc})") from None
-    geometry = None
-    for side in (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json")):
-        if side.exists():
-            try:
-                geometry = json.loads(side.read_text(encoding="utf-8"))
-            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-                raise DatasetError(f"{side.name} is not valid JSON: {exc}") from None
-            break
+    side = geometry_side_file(path)
+    where = f"{side.name} beside {path.name}" if side is not None else ""
+    geometry = _read_side_geometry(side, where) if side is not None else None
     data = arr[:, None, :] if arr.ndim == 2 else arr  # (angles, det) -> (angles, 1, det), a view
     shape = tuple(int(n) for n in arr.shape)
-    return _Source("npy", data, path.name, None, geometry, stored_shape=shape)
+    return _Source("npy", data, path.name, None, geometry, stored_shape=shape, geometry_where=where)
+
+
+def _read_side_geometry(side: Path, where: str) -> dict[str, Any] | DatasetError:
+    """The side file's JSON object, or the error that makes it unusable (raised only if used)."""
+    if not side.is_file() or side.stat().st_size > MAX_SIDE_BYTES:  # no FIFO, device or giant
+        return DatasetError(
+            f"{where} must be a regular JSON file of at most {_format_bytes(MAX_SIDE_BYTES)}"
+        )
+    try:
+        geometry = json.loads(side.read_bytes()[: MAX_SIDE_BYTES + 1].decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as exc:
+        return DatasetError(f"{where} is not valid JSON: {exc}")
+    if not isinstance(geometry, dict):
+        return DatasetError(f"{where} must hold a JSON object")
+    return geometry
+
+
+def geometry_side_file(path: Path) -> Path | None:
+    """The geometry JSON beside a ``.npy`` (``X.json``, else ``X.geometry.json``), if any: the
+    path as named (a link is the caller's to check), without opening it."""
+    for side in (path.with_suffix(".json"), path.with_name(path.stem + ".geometry.json")):
+        if side.exists() or side.is_symlink():
+            return side
+    return None
 
 
 def _fit_npy_layout(src: _Source, spec: GeometrySpec) -> _Source:
@@ -383,6 +412,10 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError
                 f"{data.shape}: its frames must be (rows, cols) = {data.shape[-2:]}"
                 + (f" with {data.shape[0]} bins" if data.ndim == 4 else "")
             )
+        if ref is not None and ref.ndim == data.ndim and ref.shape[-3] > MAX_FIELD_FRAMES:
+            raise DatasetError(
+                f"/exchange/{name} has {ref.shape[-3]} frames; at most {MAX_FIELD_FRAMES}"
+            )
     return _Source(
         "spectral" if (energies is not None or data.ndim == 4) else "dxchange",
         data,
@@ -408,7 +441,7 @@ def _open_nxtomo(
     data = _nx_get(root, "data", overrides)
     angles_ds = _nx_get(root, "rotation_angle", overrides)
     keys_ds = _nx_get(root, "image_key", overrides)
-    keys = np.asarray(keys_ds[()]).astype(np.int64).ravel()
+    keys = _read_numbers(keys_ds, keys_ds.name, "image keys").astype(np.int64)
     angles, unit = _read_angles(angles_ds, angles_ds.name)
     if data.ndim != 3:
         raise DatasetError(
@@ -528,7 +561,9 @@ def _select_spec(
     if isinstance(src.geometry_in_file, DatasetError):
         raise src.geometry_in_file
     if src.geometry_in_file is not None:
-        spec = _spec_from(src.geometry_in_file, "/tomoseg/geometry in the file")
+        spec = _spec_from(
+            src.geometry_in_file, src.geometry_where or "/tomoseg/geometry in the file"
+        )
         _check_file_angles(spec, src)
         return spec, "file"
     if src.format == "npy":
@@ -596,17 +631,6 @@ def _read_frames(src: _Source, rows: tuple[int, int] | None) -> np.ndarray:
     return np.asarray(src.data[..., r0:r1, :])
 
 
-def _field_stack(src: _Source, ref: Any, rows: tuple[int, int] | None) -> np.ndarray:
-    """The flat or dark frames (…bins, frames, rows, cols) restricted to ``rows``, float64."""
-    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
-    if isinstance(ref, tuple):  # NXtomo frame indices
-        return np.asarray(src.data[ref[1].tolist(), r0:r1, :], dtype=np.float64)
-    arr = np.asarray(ref[..., r0:r1, :], dtype=np.float64)
-    if arr.ndim == src.data.ndim - 1:  # a single frame without a frames axis
-        return arr[..., None, :, :]
-    return arr
-
-
 def _field_name(src: _Source, which: str) -> str:
     if src.format == "nxtomo":
         kind, key = ("flat", 1) if which == "white" else ("dark", 2)
@@ -624,26 +648,64 @@ def _read_field(src: _Source, which: str, rows: tuple[int, int] | None) -> np.nd
     ref = src.white if which == "white" else src.dark
     if ref is None:
         return None
-    stack = _field_stack(src, ref, rows)
     name = _field_name(src, which)
-    if stack.shape[-3] == 0:
+    r0, r1 = rows if rows is not None else (0, int(src.data.shape[-2]))
+    if isinstance(ref, tuple):  # NXtomo frame indices into the data
+        n_frames = len(ref[1])
+
+        def frames_at(lo: int, hi: int) -> np.ndarray:
+            ids = ref[1][lo:hi]
+            contiguous = len(ids) and int(ids[-1]) - int(ids[0]) + 1 == len(ids)
+            picked = slice(int(ids[0]), int(ids[-1]) + 1) if contiguous else ids.tolist()
+            return np.asarray(src.data[picked, r0:r1, :])
+
+    elif ref.ndim == src.data.ndim - 1:  # a single frame without a frames axis
+        n_frames = 1
+
+        def frames_at(lo: int, hi: int) -> np.ndarray:
+            return np.asarray(ref[..., r0:r1, :])[..., None, :, :]
+
+    else:
+        n_frames = int(ref.shape[-3])
+
+        def frames_at(lo: int, hi: int) -> np.ndarray:
+            return np.asarray(ref[..., lo:hi, r0:r1, :])
+
+    if n_frames == 0:
         raise DatasetError(f"{name} holds no {'flat' if which == 'white' else 'dark'} frames")
-    bad = int(stack.size - np.count_nonzero(np.isfinite(stack)))
+    # the mean over frames block by block: memory stays bounded whatever the frame count
+    per_frame = max(1, int(np.prod(src.data.shape[:-3], dtype=np.int64)) * (r1 - r0))
+    step = max(1, BLOCK_ELEMENTS // (per_frame * int(src.data.shape[-1])))
+    total: np.ndarray | None = None
+    bad = 0
+    for lo in range(0, n_frames, step):
+        block = frames_at(lo, min(n_frames, lo + step))
+        if block.dtype.kind not in SUPPORTED_KINDS:
+            raise DatasetError(f"{name} must hold numbers, got dtype {block.dtype}")
+        block = block.astype(np.float64)
+        bad += int(block.size - np.count_nonzero(np.isfinite(block)))
+        part = block.sum(axis=-3)
+        total = part if total is None else total + part
     if bad:
-        raise DatasetError(f"{name} contains NaN or Inf values ({bad} of {stack.size} values)")
-    return stack.mean(axis=-3)
+        raise DatasetError(f"{name} contains NaN or Inf values ({bad} values)")
+    assert total is not None
+    return total / n_frames
 
 
 def _inspect_fields(src: _Source) -> None:
     """Flats and darks checked whole when small (they usually are), otherwise on the leading
     detector rows that fit in ``INSPECT_FIELD_BYTES``; ``load_dataset`` checks all it reads."""
     n_rows, n_cols = int(src.data.shape[-2]), int(src.data.shape[-1])
-    for which, ref in (("white", src.white), ("dark", src.dark)):
-        if ref is None:
-            continue
-        frames = len(ref[1]) if isinstance(ref, tuple) else int(np.prod(ref.shape[:-2]))
-        rows = INSPECT_FIELD_BYTES // max(1, frames * n_cols * 8)
-        _read_field(src, which, (0, int(min(n_rows, max(1, rows)))))
+    if src.white is None or src.dark is None:
+        return
+    rows = (0, int(min(n_rows, max(1, INSPECT_FIELD_BYTES // max(1, n_cols * 8)))))
+    white, dark = _read_field(src, "white", rows), _read_field(src, "dark", rows)
+    if white is not None and dark is not None and not np.any(white > dark):
+        raise DatasetError(
+            f"{_field_name(src, 'white')} is nowhere above {_field_name(src, 'dark')} (on the "
+            f"detector rows {rows[0]}-{rows[1] - 1} checked): no transmission can be computed; "
+            "were the flats and darks swapped or taken with the beam off?"
+        )
 
 
 def _flat_dark_log(raw: np.ndarray, white: np.ndarray, dark: np.ndarray) -> np.ndarray:
@@ -1069,12 +1131,11 @@ def inspect_dataset(
         n = shape[-3]
         for k in sorted({0, n // 2, n - 1}):
             frame_no = int(src.frame_index[k]) if src.frame_index is not None else k
-            frame = (
-                np.asarray(src.data[..., frame_no, :, :])
-                if len(shape) == 4
-                else np.asarray(src.data[frame_no])
+            frames = (
+                [src.data[b, frame_no] for b in range(shape[0])] if len(shape) == 4 else [src.data]
             )
-            if not np.all(np.isfinite(frame)):
+            picked = None if len(shape) == 4 else np.array([frame_no])
+            if any(first_non_finite(f, picked) is not None for f in frames):
                 raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
         _inspect_fields(src)
         out_shape = list(shape)

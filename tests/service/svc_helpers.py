@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 from typing import Any
@@ -9,6 +10,8 @@ from typing import Any
 import h5py
 import numpy as np
 from fastapi.testclient import TestClient
+
+from workers.settings import Settings
 
 
 def write_dx(
@@ -68,3 +71,27 @@ def submit_sleep(
     """Submit the diagnostic ``sleep`` job and return its record (asserting the 202)."""
     params = {"iterations": iterations, "seconds_per_iteration": seconds_per_iteration}
     return submit_job(client, dataset_id, "sleep", params)
+
+
+def assert_problem(response: Any, status: int, needle: str = "") -> dict[str, Any]:
+    assert response.status_code == status, response.text
+    assert response.headers["content-type"].startswith("application/problem+json")
+    body = response.json()
+    assert body["status"] == status and body["title"] and body["detail"]
+    if needle:
+        assert needle in json.dumps(body), body
+    return body
+
+
+def assert_nothing_stored(client: TestClient, settings: Settings) -> None:
+    assert client.get("/v1/datasets").json()["items"] == []
+    leftovers = list((settings.data_dir / "datasets").iterdir())
+    assert leftovers == [], leftovers
+
+
+def upload(
+    client: TestClient, path: Path, content_type: str = "application/x-hdf5", geometry: Any = None
+) -> Any:
+    data = {"geometry": json.dumps(geometry)} if geometry is not None else {}
+    with open(path, "rb") as fh:
+        return client.post("/v1/datasets", files={"file": (path.name, fh, content_type)}, data=data)

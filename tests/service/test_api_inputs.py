@@ -11,33 +11,17 @@ import h5py
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from svc_helpers import geometry_2d, submit_job, wait_state, write_dx
+from svc_helpers import (
+    assert_nothing_stored,
+    assert_problem,
+    geometry_2d,
+    submit_job,
+    upload,
+    wait_state,
+    write_dx,
+)
 
 from workers.settings import Settings
-
-
-def assert_problem(response: Any, status: int, needle: str = "") -> dict[str, Any]:
-    assert response.status_code == status, response.text
-    assert response.headers["content-type"].startswith("application/problem+json")
-    body = response.json()
-    assert body["status"] == status and body["title"] and body["detail"]
-    if needle:
-        assert needle in json.dumps(body), body
-    return body
-
-
-def assert_nothing_stored(client: TestClient, settings: Settings) -> None:
-    assert client.get("/v1/datasets").json()["items"] == []
-    leftovers = list((settings.data_dir / "datasets").iterdir())
-    assert leftovers == [], leftovers
-
-
-def upload(
-    client: TestClient, path: Path, content_type: str = "application/x-hdf5", geometry: Any = None
-) -> Any:
-    data = {"geometry": json.dumps(geometry)} if geometry is not None else {}
-    with open(path, "rb") as fh:
-        return client.post("/v1/datasets", files={"file": (path.name, fh, content_type)}, data=data)
 
 
 def test_truncated_hdf5_is_422(client: TestClient, settings: Settings, tmp_path: Path) -> None:
@@ -576,9 +560,11 @@ def test_hdf5_references_to_other_files_cannot_read_outside_what_a_client_may(
     inside = _stub_referring_to(shared / "inside.h5", inside_target, kind)
     response = client.post("/v1/datasets", json={"path": str(inside)})
     assert response.status_code == 201, response.text
-    # repointed after registration: the worker refuses it at job time (by its new target, or
-    # by its changed size, whichever HDF5's allocation gives)
+    # repointed after registration, its modification time put back: the worker refuses it at
+    # job time (by its new target, or by its changed size, whichever HDF5's allocation gives)
+    before = inside.stat()
     _stub_referring_to(inside, secret, kind)
+    os.utime(inside, ns=(before.st_atime_ns, before.st_mtime_ns))
     job = submit_job(client, response.json()["id"], "fbp")
     final = wait_state(client, job["id"], ("succeeded", "failed"))
     if inside.stat().st_size == response.json()["size"]:
