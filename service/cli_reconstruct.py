@@ -260,9 +260,15 @@ def main(args: argparse.Namespace) -> int:
         info = inspect_dataset(args.file, geometry=geometry)
     except DatasetError as exc:
         return _fail(str(exc))
+    except (ValueError, TypeError, OverflowError, RecursionError, MemoryError) as exc:
+        return _fail(f"{args.file.name} is not usable: {type(exc).__name__}: {exc}")
     mismatch = entry.mismatch(info["kind"], info["geometry"]["type"])
     if mismatch is not None:
         return _fail(f"{mismatch[1]} ({args.file.name})")
+    try:  # made now, so an output folder that cannot exist is a usage error before the run
+        args.outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        return _fail(f"-o {args.outdir}: cannot create the folder ({exc.strerror or exc})")
     from workers.pipelines.context import JobCancelled, JobContext
 
     def resolve(ref: str) -> Path:

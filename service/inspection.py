@@ -143,9 +143,9 @@ def inspect_file(
             "header, tus metadata 'geometry' or the registration's 'geometry'"
         )
     _precheck(path, fmt, max_elements, max_dimension)
-    from algorithms.io.datasets import DatasetError, inspect_dataset
-
     from pydantic import ValidationError
+
+    from algorithms.io.datasets import DatasetError, inspect_dataset
 
     try:
         info = inspect_dataset(path, geometry, max_bytes=max_elements * 8)

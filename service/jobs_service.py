@@ -16,6 +16,7 @@ from workers.settings import Settings
 from workers.slabs import split_rows
 from workers.storage import Storage
 from workers.store import JobRow, Store, as_utc, new_id
+from workers.tasks import SERVER_PATH_PARAMS
 
 
 def job_public(row: JobRow, storage: Storage) -> JobPublic:
@@ -254,7 +255,6 @@ def submit_job(
 
 REFERENCE_PARAMS = {"calibration": "calibration.json"}
 # parameters naming a file on the server (command line: any path; service: allowed roots only)
-SERVER_PATH_PARAMS = ("library",)
 
 
 def _replay(

@@ -117,6 +117,26 @@ def _resolver(store: Store, storage: Storage):  # noqa: ANN202 - returns Callabl
     return resolve
 
 
+SERVER_PATH_PARAMS = ("library",)  # parameters naming a file on the server
+
+
+def _check_server_paths(params: dict[str, Any], settings: Settings) -> None:
+    """Checked at submission and again here: the file may have been replaced by a link since."""
+    roots = [Path(root).resolve() for root in settings.allowed_roots]
+    for key in SERVER_PATH_PARAMS:
+        value = params.get(key)
+        if not isinstance(value, str) or not value:
+            continue
+        try:
+            real = Path(value).resolve(strict=True)
+        except (OSError, RuntimeError):
+            raise ValueError(f"params.{key}: {value} does not exist any more") from None
+        if not any(real.is_relative_to(root) for root in roots) or not real.is_file():
+            raise ValueError(
+                f"params.{key}: {value} now leads outside the allowed roots or to no regular file"
+            )
+
+
 def _check_dataset_file(dataset: DatasetRow, settings: Settings) -> None:
     """The file is still the one validated: same size, and (HDF5) no reference to files outside
     what it may read. A registered file stays under its owner's control after registration."""
@@ -204,6 +224,7 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         if entry is None:
             raise ValueError(f"unknown algorithm {row.algorithm!r} on this worker")
         params = entry.params.model_validate(row.params)
+        _check_server_paths(row.params, settings)
         dataset = store.get_dataset(row.dataset_id) if row.dataset_id else None
         if row.dataset_id and dataset is None:
             raise ValueError(f"dataset {row.dataset_id} no longer exists")

@@ -382,6 +382,8 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError
     data = f["exchange/data"]
     if not isinstance(data, h5py.Dataset):
         raise DatasetError("/exchange/data is not a dataset")
+    if data.shape is None:
+        raise DatasetError("/exchange/data has an empty (null) dataspace")
     theta = None
     if "exchange/theta" in f:
         theta, unit = _read_angles(f["exchange/theta"], "/exchange/theta")
@@ -441,6 +443,8 @@ def _open_nxtomo(
     data = _nx_get(root, "data", overrides)
     angles_ds = _nx_get(root, "rotation_angle", overrides)
     keys_ds = _nx_get(root, "image_key", overrides)
+    if data.shape is None:
+        raise DatasetError(f"NXtomo {data.name} has an empty (null) dataspace")
     keys = _read_numbers(keys_ds, keys_ds.name, "image keys").astype(np.int64)
     angles, unit = _read_angles(angles_ds, angles_ds.name)
     if data.ndim != 3:

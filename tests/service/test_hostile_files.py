@@ -252,3 +252,18 @@ def test_a_corrupt_chunk_in_integer_data_is_found_at_upload(
     path.write_bytes(bytes(raw))
     assert_problem(upload(client, path, geometry=geometry_2d()), 422)
     assert_nothing_stored(client, settings)
+
+
+def test_a_library_file_swapped_for_a_link_after_submission_fails_at_run_time(
+    settings: Settings, shared: Path, tmp_path: Path
+) -> None:
+    from workers.tasks import _check_server_paths
+
+    library = shared / "lib.json"
+    library.write_text("{}")
+    _check_server_paths({"library": str(library)}, settings)  # as submitted: fine
+    (tmp_path / "other.json").write_text("{}")
+    library.unlink()
+    os.symlink(tmp_path / "other.json", library)
+    with pytest.raises(ValueError, match="outside the allowed roots"):
+        _check_server_paths({"library": str(library)}, settings)
