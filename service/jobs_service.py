@@ -15,7 +15,7 @@ from workers.registry import find
 from workers.settings import Settings
 from workers.slabs import split_rows
 from workers.storage import Storage
-from workers.store import JobRow, Store, as_utc, new_id
+from workers.store import ActiveLimit, DatasetGone, JobRow, Store, as_utc, new_id
 from workers.tasks import SERVER_PATH_PARAMS
 
 
@@ -186,12 +186,6 @@ def submit_job(
             "webhooks need TOMOSEG_WEBHOOK_SECRET on the server",
             errors=[{"field": "webhook_url", "message": "not configured"}],
         )
-    if store.count_active(principal.name) >= settings.max_active_jobs_per_key:
-        raise Problem(
-            429,
-            f"at most {settings.max_active_jobs_per_key} active jobs per API key",
-            headers={"Retry-After": "5"},
-        )
     wants_gpu = params_json.get("device") == "cuda" and entry.uses_device
     queue = body.queue or ("gpu" if wants_gpu else entry.queue)
     row = JobRow(
@@ -211,21 +205,24 @@ def submit_job(
     slabs = _slab_plan(entry.slab_separable, geometry or dataset.geometry, settings.slab_rows)
     row.slabs_total = len(slabs)
     try:
-        store.add_job(row)
+        store.add_job(row, max_active=settings.max_active_jobs_per_key)
     except IntegrityError:  # a concurrent retry with the same Idempotency-Key won the race
         existing = store.find_idempotent(principal.name, idempotency_key or "")
         if existing is None:
             raise
         return _replay(existing, body, entry.name, params_json, idempotency_key or ""), False
-    if store.get_dataset(dataset.id) is None:
-        # deleted between the check above and now (a DELETE that counted no active job yet):
-        # withdraw the job rather than queue one that can only fail
-        store.delete_job(row.id)
+    except ActiveLimit:
+        raise Problem(
+            429,
+            f"at most {settings.max_active_jobs_per_key} active jobs per API key",
+            headers={"Retry-After": "5"},
+        ) from None
+    except DatasetGone:
         raise Problem(
             422,
             f"dataset {dataset.id} was deleted while the job was being submitted",
             errors=[{"field": "dataset_id", "message": "deleted"}],
-        )
+        ) from None
     if slabs:
         children = []
         for lo, hi in slabs:

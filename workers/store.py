@@ -41,6 +41,15 @@ from sqlalchemy import (
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
+
+class DatasetGone(LookupError):
+    """The dataset of a new job no longer exists or is being deleted."""
+
+
+class ActiveLimit(RuntimeError):
+    """The owner already has the most active jobs allowed."""
+
+
 ACTIVE_STATES = ("queued", "running", "cancelling")
 FINAL_STATES = ("succeeded", "failed", "cancelled")
 STATES = ACTIVE_STATES + FINAL_STATES
@@ -236,9 +245,22 @@ class Store:
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
 
     @contextmanager
-    def session(self) -> Iterator[Session]:
+    def session(self, lock: bool = False) -> Iterator[Session]:
+        """One transaction. ``lock``: a read-then-write that must not interleave with another
+        writer. PostgreSQL gets that from the ``FOR UPDATE`` of the rows read; SQLite ignores
+        ``FOR UPDATE`` and its driver begins a transaction only at the first write, so a
+        claim could land between a cancel's read and its write: ``BEGIN IMMEDIATE`` takes the
+        write lock first (readers carry on under WAL)."""
         with self._sessions.begin() as session:
+            if lock and self.engine.dialect.name == "sqlite":
+                session.connection().exec_driver_sql("BEGIN IMMEDIATE")
             yield session
+
+    def _serialise(self, session: Session, key: str) -> None:
+        """PostgreSQL: serialise transactions on ``key`` (rows not yet inserted cannot be
+        locked); SQLite's ``BEGIN IMMEDIATE`` already serialises every locked session."""
+        if self.engine.dialect.name == "postgresql":
+            session.execute(text("SELECT pg_advisory_xact_lock(hashtext(:key))"), {"key": key})
 
     def ping(self) -> None:
         with self.engine.connect() as conn:
@@ -294,9 +316,48 @@ class Store:
             if row is not None:
                 s.delete(row)
 
+    def mark_deleting(self, dataset_id: str, deleting: bool = True) -> int:
+        """Start (or undo) a dataset's deletion: the number of its queued or running jobs, and
+        only when there are none the mark, atomically with ``add_job``'s check, so that a
+        submission racing a DELETE either lands first (the DELETE then sees it: 409) or is
+        refused (``DatasetGone``)."""
+        with self.session(lock=True) as s:
+            row = s.get(DatasetRow, dataset_id, with_for_update=True)
+            if row is None:
+                return 0
+            active = 0
+            if deleting:
+                q = select(func.count()).where(
+                    JobRow.dataset_id == dataset_id, JobRow.state.in_(ACTIVE_STATES)
+                )
+                active = int(s.scalar(q) or 0)
+            if active == 0:
+                shape = dict(row.shape or {})
+                shape["deleting"] = deleting
+                row.shape = shape
+            return active
+
     # Jobs --------------------------------------------------------------------------------------
-    def add_job(self, row: JobRow) -> JobRow:
-        with self.session() as s:
+    def add_job(self, row: JobRow, max_active: int | None = None) -> JobRow:
+        """Insert a job; a top-level one only while its dataset exists and is not being
+        deleted (``DatasetGone``) and its owner has fewer than ``max_active`` active jobs
+        (``ActiveLimit``), checked in the same locked transaction: concurrent submissions
+        cannot all pass a count taken before any of them is inserted."""
+        with self.session(lock=row.parent_id is None) as s:
+            if row.parent_id is None:
+                self._serialise(s, f"jobs|{row.owner}")
+                if row.dataset_id is not None:
+                    dataset = s.get(DatasetRow, row.dataset_id, with_for_update=True)
+                    if dataset is None or (dataset.shape or {}).get("deleting"):
+                        raise DatasetGone(row.dataset_id)
+                if max_active is not None:
+                    q = select(func.count()).where(
+                        JobRow.owner == row.owner,
+                        JobRow.state.in_(ACTIVE_STATES),
+                        JobRow.parent_id.is_(None),
+                    )
+                    if int(s.scalar(q) or 0) >= max_active:
+                        raise ActiveLimit(max_active)
             s.add(row)
             s.add(EventRow(job_id=row.id, kind="state", data={"state": row.state}))
         return row
@@ -325,15 +386,6 @@ class Store:
         if owner is not None:
             q = q.where(JobRow.owner == owner)
         return self._page(q, JobRow, page_size, page_token, f"jobs|{state}|{owner}")
-
-    def count_active(self, owner: str) -> int:
-        with self.session() as s:
-            q = select(func.count()).where(
-                JobRow.owner == owner,
-                JobRow.state.in_(ACTIVE_STATES),
-                JobRow.parent_id.is_(None),
-            )
-            return int(s.scalar(q) or 0)
 
     def count_active_on_dataset(self, dataset_id: str) -> int:
         """Jobs (slab children included) still queued or running on ``dataset_id``."""
@@ -479,7 +531,7 @@ class Store:
     ) -> bool:
         """Record a final state once (only from a non-final state, and only by the lease owner)."""
         now = utcnow()
-        with self.session() as s:
+        with self.session(lock=True) as s:
             row = s.get(JobRow, job_id, with_for_update=True)
             if row is None or row.state in FINAL_STATES:
                 return False
@@ -508,7 +560,7 @@ class Store:
 
     def request_cancel(self, job_id: str) -> JobRow | None:
         """Queued jobs are cancelled at once; running ones get the flag and go to ``cancelling``."""
-        with self.session() as s:
+        with self.session(lock=True) as s:
             row = s.get(JobRow, job_id, with_for_update=True)
             if row is None:
                 return None

@@ -169,13 +169,17 @@ def delete_dataset(
     dataset_id: str, principal: Submitter, store: StoreDep, storage: StorageDep
 ) -> Response:
     row = _owned(store, dataset_id, principal)
-    active = store.count_active_on_dataset(dataset_id)
+    active = store.mark_deleting(dataset_id)  # from here on no job can be submitted on it
     if active:
         raise Problem(
             409,
             f"dataset {dataset_id} is used by {active} queued or running job(s); cancel them first",
         )
     if not row.registered:  # type: ignore[attr-defined]
-        remove_or_503(lambda: storage.remove_dataset(dataset_id, strict=True), dataset_id)
+        try:
+            remove_or_503(lambda: storage.remove_dataset(dataset_id, strict=True), dataset_id)
+        except Problem:
+            store.mark_deleting(dataset_id, deleting=False)  # kept, and usable again
+            raise
     store.delete_dataset(dataset_id)  # only once its files are gone: a record is never orphaned
     return Response(status_code=204)

@@ -95,3 +95,16 @@ def test_lost_lease_leaves_the_new_owner_alone(pg_url: str, tmp_path) -> None:
     assert Storage(tmp_path).artifact_path(job_id, "run.json") is not None
     assert store.get_job(job_id).runs == 1  # type: ignore[union-attr]
     assert run_job(job_id, settings).outcome == "duplicate"  # a redelivery of a finished job
+
+
+def test_store_races_on_postgres(pg_url: str) -> None:
+    from store_races import (
+        check_a_dataset_delete_and_a_submission_never_both_win,
+        check_active_limit_holds_under_concurrent_submissions,
+        check_cancel_of_a_queued_job_never_races_its_claim,
+    )
+
+    store = Store(pg_url)
+    check_active_limit_holds_under_concurrent_submissions(store)
+    check_cancel_of_a_queued_job_never_races_its_claim(store)
+    check_a_dataset_delete_and_a_submission_never_both_win(store)

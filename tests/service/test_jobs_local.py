@@ -378,3 +378,18 @@ def test_dataset_in_use_cannot_be_deleted(shared: Any, tmp_path: Path) -> None:
     client.post(f"/v1/jobs/{job['id']}/cancel")
     wait_state(client, job["id"], ("cancelled",), timeout=30)
     assert client.delete(f"/v1/datasets/{ds['id']}").status_code == 204
+
+
+def test_store_races_on_sqlite(tmp_path: Path) -> None:
+    from store_races import (
+        check_a_dataset_delete_and_a_submission_never_both_win,
+        check_active_limit_holds_under_concurrent_submissions,
+        check_cancel_of_a_queued_job_never_races_its_claim,
+    )
+
+    from workers.store import Store
+
+    store = Store(f"sqlite:///{tmp_path / 'races.db'}")
+    check_active_limit_holds_under_concurrent_submissions(store)
+    check_cancel_of_a_queued_job_never_races_its_claim(store)
+    check_a_dataset_delete_and_a_submission_never_both_win(store)
