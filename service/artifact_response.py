@@ -36,6 +36,12 @@ class ArtifactResponse(FileResponse):
                 headers = [(k, v) for k, v in scope["headers"] if k.lower() != b"range"]
                 scope = {**scope, "headers": headers}
             except RangeNotSatisfiable:
+                kept = satisfiable_ranges(http_range, size)
+                if kept:  # RFC 9110 §14.2: 416 only when no range can be served
+                    headers = [(k, v) for k, v in scope["headers"] if k.lower() != b"range"]
+                    scope = {**scope, "headers": [*headers, (b"range", kept.encode())]}
+                    await super().__call__(scope, receive, send)
+                    return
                 response = problem_response(
                     416,
                     f"the requested range lies outside the file's {size} bytes",
@@ -52,3 +58,22 @@ class ArtifactResponse(FileResponse):
         etag = self.headers.get("etag", "")
         tags = [t.strip().removeprefix("W/") for t in if_none_match.split(",")]
         return bool(etag) and (if_none_match.strip() == "*" or etag.removeprefix("W/") in tags)
+
+
+def satisfiable_ranges(header: str, size: int) -> str:
+    """The ranges of a ``bytes=`` header that a file of ``size`` bytes can serve, as a header
+    value ("" when none): a range starting at or past the end, or an empty suffix, is dropped."""
+    unit, _, spec = header.partition("=")
+    if unit.strip().lower() != "bytes":
+        return ""
+    kept = []
+    for part in spec.split(","):
+        first, dash, last = part.strip().partition("-")
+        if not dash:
+            continue
+        first, last = first.strip(), last.strip()
+        if first.isdigit() and int(first) < size:
+            kept.append(f"{first}-{last}")
+        elif not first and last.isdigit() and int(last) > 0 and size > 0:
+            kept.append(f"-{last}")
+    return f"bytes={','.join(kept)}" if kept else ""

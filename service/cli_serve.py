@@ -10,6 +10,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+GRACEFUL_SHUTDOWN_S = 5  # seconds a stop waits for open connections before closing them
+
 EXIT_OK, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 
 
@@ -82,6 +84,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
             port=settings.port,
             log_level=args.log_level,
             access_log=args.log_level == "debug",
+            # open event streams or stalled uploads must not hold a stop (and the job pool)
+            # for hours: after this many seconds uvicorn closes them and the lifespan shutdown
+            # stops the pool and requeues its jobs
+            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         )
     except SystemExit as exc:  # uvicorn exits 3 when it cannot start: one of our codes instead
         return EXIT_OK if exc.code in (None, 0) else EXIT_FAILURE

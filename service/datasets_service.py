@@ -129,7 +129,12 @@ async def finalize_dataset(
         sha256=sha256,
         geometry=info["geometry"],
     )
-    return store.add_dataset(row)
+    try:
+        return store.add_dataset(row)
+    except BaseException:  # no record (a full disk, a lost database): no file either
+        if not registered:
+            storage.remove_dataset(dataset_id)
+        raise
 
 
 def new_dataset_dir(storage: Storage) -> tuple[str, Path]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -29,9 +30,11 @@ TITLES = {
     415: "Unsupported Media Type",
     416: "Range Not Satisfiable",
     422: "Unprocessable Content",
+    423: "Locked",
     429: "Too Many Requests",
     500: "Internal Server Error",
     503: "Service Unavailable",
+    507: "Insufficient Storage",
 }
 
 
@@ -123,8 +126,24 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        if storage_full(exc):
+            log.error("storage full on %s: %s", request.url.path, exc)
+            return problem_response(
+                507,
+                "the server's storage is full; nothing was stored, retry once space is freed",
+                request,
+                headers={"Connection": "close"},  # an unread request body may follow
+            )
         log.exception("unhandled error on %s", request.url.path)
         return problem_response(500, "internal error; see the server log", request)
+
+
+def storage_full(exc: BaseException) -> bool:
+    """A full disk or quota, from the file system or from SQLite on the same disk."""
+    if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    text = str(getattr(exc, "orig", exc)).lower()
+    return "database or disk is full" in text
 
 
 def allowed_methods(app: FastAPI, request: Request) -> str:

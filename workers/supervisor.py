@@ -74,6 +74,7 @@ def prune_stale_tus_uploads(storage: Storage, older_than_s: float) -> int:
         if newest < cutoff:
             data.unlink(missing_ok=True)
             meta.unlink(missing_ok=True)
+            meta.with_suffix(".lock").unlink(missing_ok=True)
             log.info("removed the stale tus upload %s", data.name)
             removed += 1
     return removed

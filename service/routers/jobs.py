@@ -24,6 +24,7 @@ from workers.store import FINAL_STATES, JobRow, PageTokenError, Store
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 SSE_POLL_S = 0.2
+SSE_MAX_POLL_S = 1.0
 SSE_KEEPALIVE_S = 15.0
 
 
@@ -42,7 +43,7 @@ def create_job(
     store: StoreDep,
     storage: StorageDep,
     executor: ExecutorDep,
-    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+    idempotency_key: Annotated[str | None, Header(min_length=1, max_length=200)] = None,
 ) -> JSONResponse:
     row, created = submit_job(
         body,
@@ -136,7 +137,7 @@ async def job_events(
         raise Problem(400, "Last-Event-ID must be an integer event id") from None
 
     async def stream() -> AsyncIterator[bytes]:
-        last, idle = after, 0.0
+        last, idle, delay = after, 0.0, SSE_POLL_S
         yield b"retry: 1000\n\n"
         while True:
             events = await run_in_threadpool(store.events_after, job_id, last)
@@ -145,20 +146,27 @@ async def job_events(
                 yield f"id: {ev.id}\nevent: {ev.kind}\ndata: {json.dumps(ev.data)}\n\n".encode()
                 if ev.kind == "state" and ev.data.get("state") in FINAL_STATES:
                     return
-            if not events:
-                row = await run_in_threadpool(store.get_job, job_id)
-                if row is None or (
-                    row.state in FINAL_STATES
-                    and not await run_in_threadpool(store.events_after, job_id, last)
-                ):
-                    return
-                if await request.is_disconnected():
-                    return
-                idle += SSE_POLL_S
-                if idle >= SSE_KEEPALIVE_S:
-                    idle = 0.0
-                    yield b": keep-alive\n\n"
-                await asyncio.sleep(SSE_POLL_S)
+            if events:
+                delay = SSE_POLL_S
+                continue
+            row = await run_in_threadpool(store.get_job, job_id)
+            if row is None:  # deleted while queued: say so, rather than end without a word
+                yield f"event: deleted\ndata: {json.dumps({'job_id': job_id})}\n\n".encode()
+                return
+            if row.state in FINAL_STATES and not await run_in_threadpool(
+                store.events_after, job_id, last
+            ):
+                return
+            if await request.is_disconnected():
+                return
+            idle += delay
+            if idle >= SSE_KEEPALIVE_S:
+                idle = 0.0
+                yield b": keep-alive\n\n"
+            await asyncio.sleep(delay)
+            # a quiet job is polled less and less often (up to once a second), so a dashboard
+            # with many tabs open does not load the database; any event resets the pace
+            delay = min(SSE_MAX_POLL_S, delay * 1.5)
 
     return StreamingResponse(
         stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"}

@@ -7,8 +7,11 @@ A finished upload becomes a dataset (validated like any upload); its id is retur
 from __future__ import annotations
 
 import base64
+import fcntl
 import json
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +68,27 @@ def _save(storage: Storage, upload_id: str, meta: dict[str, Any]) -> None:
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(meta))
     os.replace(tmp, path)
+
+
+@contextmanager
+def _exclusive(storage: Storage, upload_id: str) -> Iterator[None]:
+    """One writer per upload (across threads and processes): a second PATCH or DELETE while one
+    runs would interleave its bytes with the first's (a client retry racing its original) and
+    could destroy the upload; it is 423 Locked instead, as tusd answers, and can be retried."""
+    lock_path = storage.upload_path(upload_id).with_suffix(".lock")
+    fd = os.open(lock_path, os.O_CREAT | os.O_RDWR, 0o600)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise Problem(
+                423,
+                "another request is writing this upload; retry once it has finished (HEAD gives "
+                "the offset)",
+            ) from None
+        yield
+    finally:
+        os.close(fd)
 
 
 def _parse_metadata(header: str) -> dict[str, str]:
@@ -163,6 +187,21 @@ async def tus_patch(
     if request.headers.get("content-type", "") != "application/offset+octet-stream":
         raise Problem(415, "a PATCH body must be application/offset+octet-stream")
     meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+    with _exclusive(storage, upload_id):
+        meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+        return await _append(request, upload_id, meta, principal, settings, store, storage)
+
+
+async def _append(
+    request: Request,
+    upload_id: str,
+    meta: dict[str, Any],
+    principal: Any,
+    settings: Any,
+    store: Any,
+    storage: Storage,
+) -> Response:
+    """The PATCH itself, under the upload's lock."""
     path = storage.upload_path(upload_id)
     offset_text = request.headers.get("upload-offset", "")
     current = path.stat().st_size
@@ -224,5 +263,7 @@ def tus_delete(
         storage.upload_path(upload_id).unlink(missing_ok=True)
         _meta_path(storage, upload_id).unlink(missing_ok=True)
 
-    remove_or_503(remove, upload_id)
+    with _exclusive(storage, upload_id):
+        remove_or_503(remove, upload_id)
+    storage.upload_path(upload_id).with_suffix(".lock").unlink(missing_ok=True)
     return Response(status_code=204, headers={"Tus-Resumable": TUS_VERSION})

@@ -140,6 +140,28 @@ def test_webhook_signed_and_retried(settings: Settings, tmp_path: Path) -> None:
     )
 
 
+def test_a_tus_patch_while_another_writes_the_upload_is_423(
+    client: TestClient, settings: Settings, tmp_path: Path
+) -> None:
+    """A retry racing its original must not interleave bytes: the second writer is refused
+    and the upload stays resumable."""
+    from service.routers.uploads import _exclusive
+    from workers.storage import Storage
+
+    raw = write_dx(tmp_path / "scan.h5").read_bytes()
+    created = client.post("/v1/uploads", headers=dict(TUS, **{"Upload-Length": str(len(raw))}))
+    url = created.headers["location"]
+    upload_id = url.rstrip("/").rsplit("/", 1)[-1]
+    patch = dict(TUS, **{"Content-Type": "application/offset+octet-stream", "Upload-Offset": "0"})
+    with _exclusive(Storage(settings.data_dir), upload_id):  # the original, still writing
+        racing = client.patch(url, content=raw, headers=patch)
+        assert racing.status_code == 423 and "retry" in racing.json()["detail"]
+        assert client.delete(url, headers=TUS).status_code == 423
+    assert client.head(url, headers=TUS).headers["upload-offset"] == "0"
+    done = client.patch(url, content=raw, headers=patch)
+    assert done.status_code == 204 and done.headers["tomoseg-dataset-id"]
+
+
 def test_tus_upload_interrupted_and_resumed(client: TestClient, tmp_path: Path) -> None:
     path = write_dx(tmp_path / "scan.h5", shape=(16, 1, 64))
     raw = path.read_bytes()

@@ -843,6 +843,14 @@ def test_head_on_json_resources_gives_the_headers_of_get(
     assert client.head("/v1/datasets/ds_missing").status_code == 404
 
 
+def test_an_empty_idempotency_key_is_400_not_a_key_everyone_shares(
+    client: TestClient, dataset: dict[str, Any]
+) -> None:
+    body = {"dataset_id": dataset["id"], "algorithm": "sleep", "params": {}}
+    response = client.post("/v1/jobs", json=body, headers={"Idempotency-Key": ""})
+    assert_problem(response, 400, "idempotency")
+
+
 def test_405_allow_lists_every_method_of_the_path(client: TestClient) -> None:
     response = client.put("/v1/jobs/job_x")
     assert_problem(response, 405, "")

@@ -267,3 +267,33 @@ def test_a_library_file_swapped_for_a_link_after_submission_fails_at_run_time(
     os.symlink(tmp_path / "other.json", library)
     with pytest.raises(ValueError, match="outside the allowed roots"):
         _check_server_paths({"library": str(library)}, settings)
+
+
+def test_a_full_disk_is_507_and_leaves_nothing_stored(
+    settings: Settings, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import errno
+    import sqlite3
+
+    from sqlalchemy.exc import OperationalError
+
+    from service.main import create_app
+    from workers.store import Store
+
+    client = TestClient(create_app(settings), raise_server_exceptions=False)
+
+    def full(*_: Any, **__: Any) -> None:
+        raise OperationalError("INSERT", {}, sqlite3.OperationalError("database or disk is full"))
+
+    monkeypatch.setattr(Store, "add_dataset", full)
+    response = upload(client, write_dx(tmp_path / "a.h5"))
+    body = assert_problem(response, 507, "storage is full")
+    assert response.headers["connection"] == "close" and "retry" in body["detail"]
+    assert list((settings.data_dir / "datasets").iterdir()) == []
+
+    def no_space(*_: Any, **__: Any) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Store, "add_dataset", no_space)
+    assert_problem(upload(client, write_dx(tmp_path / "b.h5")), 507)
+    assert list((settings.data_dir / "datasets").iterdir()) == []

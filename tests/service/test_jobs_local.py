@@ -99,6 +99,9 @@ def test_job_runs_and_serves_artifacts_with_range(shared: Any) -> None:
     assert beyond.status_code == 416 and beyond.headers["content-range"] == "bytes */5000"
     assert beyond.headers["content-type"].startswith("application/problem+json")
     assert beyond.json()["status"] == 416
+    mixed = client.get(arts["result.bin"]["href"], headers={"Range": "bytes=0-1,9000-"})
+    assert mixed.status_code == 206 and mixed.content == full.content[:2]  # RFC 9110 §14.2
+    assert mixed.headers["content-range"] == "bytes 0-1/5000"
     assert client.get(f"/v1/jobs/{job['id']}/artifacts/..%2Fx").status_code == 404
     etag = full.headers["etag"]  # a client holding the current copy gets 304, no body
     cached = client.get(arts["result.bin"]["href"], headers={"If-None-Match": etag})
@@ -223,6 +226,26 @@ def test_sse_events_resume_with_last_event_id(shared: Any) -> None:
     ).text
     resumed_ids = [int(b.split("\n")[0][4:]) for b in resumed.split("\n\n") if b.startswith("id: ")]
     assert resumed_ids == ids[2:]
+
+
+def test_sse_on_a_queued_job_that_is_deleted_ends_with_a_deleted_event(shared: Any) -> None:
+    import threading
+
+    client, dataset, _ = shared
+    blocker = submit(client, dataset["id"], iterations=40, seconds_per_iteration=0.05)
+    queued = submit(client, dataset["id"], iterations=1, seconds_per_iteration=0)
+    received: list[str] = []
+    listener = threading.Thread(
+        target=lambda: received.append(client.get(f"/v1/jobs/{queued['id']}/events").text)
+    )
+    listener.start()
+    time.sleep(0.3)
+    assert client.delete(f"/v1/jobs/{queued['id']}").status_code == 204
+    listener.join(timeout=10)
+    assert received and received[0].rstrip().endswith(f'data: {{"job_id": "{queued["id"]}"}}')
+    assert "event: deleted" in received[0]
+    client.post(f"/v1/jobs/{blocker['id']}/cancel")
+    wait_state(client, blocker["id"], ("cancelled", "succeeded"))
 
 
 @pytest.mark.slow
