@@ -358,6 +358,7 @@ def _deform(
             "mean_displacement": float(np.linalg.norm(disp, axis=1).mean()) if len(disp) else 0.0,
             "force": magnitude,
             "energy": energy,
+            "objective": energy,  # the contract's name for what is minimised
             "step": params.tau * step,
             "vertices": len(alm.vertices),
             "triangles": len(alm.triangles),

@@ -364,6 +364,7 @@ def fit_siren(
             continue
         record: dict[str, float] = {"iteration": it} | {k: v / window for k, v in totals.items()}
         record["residual"] = math.sqrt(record["data"])
+        record["objective"] = record["loss"]  # the contract's name for what is minimised
         record["seconds"] = time.perf_counter() - start
         records.append(record)
         totals = dict.fromkeys(totals, 0.0)

@@ -463,9 +463,9 @@ def _open_nxtomo(
     if (len(flats) == 0) != (len(darks) == 0):
         has, lacks = ("flats (image_key 1)", "darks (image_key 2)")[:: 1 if len(flats) else -1]
         raise DatasetError(f"NXtomo {keys_ds.name} has {has} but no {lacks}: give both or neither")
-    unknown = sorted(set(np.unique(keys).tolist()) - {0, 1, 2, 3, 4})
+    unknown = sorted(set(np.unique(keys).tolist()) - {-1, 0, 1, 2, 3, 4})
     key_notes: tuple[str, ...] = ()
-    if unknown:  # NXtomo defines 0-4; other keys are frames nobody said how to use
+    if unknown:  # NXtomo's 0-4 and the contract's -1 (alignment); others nobody said how to use
         key_notes = (
             f"{keys_ds.name} holds keys {unknown} that NXtomo does not define; those "
             f"{int(np.isin(keys, unknown).sum())} frames were ignored",

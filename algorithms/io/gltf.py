@@ -64,8 +64,9 @@ def _part_measure(vertices: np.ndarray, faces: np.ndarray, flat: bool) -> float:
 def write_mesh_glb(
     path: str | os.PathLike[str], parts: Sequence[MeshPart], units: str = "mm"
 ) -> Path:
-    """Write one glTF node (and mesh) per part, named after it, with node and mesh ``extras``
-    ``{label, attenuation, volume, units}``; vertex coordinates converted to metres.
+    """Write one glTF node (and mesh) per part, named after it, with node ``extras``
+    ``{label, attenuation, volume, units}`` (mesh ``extras`` the same, ``units`` as
+    ``geometry_units``); vertex coordinates converted to metres.
     """
     import trimesh
 
@@ -97,7 +98,11 @@ def write_mesh_glb(
             "units": units,
         }
         mesh = trimesh.Trimesh(vertices=verts * scale, faces=faces, process=False)
-        mesh.metadata.update(extras)
+        # Readers such as trimesh take a *mesh*'s extras.units as its coordinate unit; the
+        # coordinates are metres, so the mesh carries the geometry's unit under another name
+        # and the node keeps the contract's extras.units (the unit of ``volume``).
+        mesh.metadata.update({k: v for k, v in extras.items() if k != "units"})
+        mesh.metadata["geometry_units"] = units
         scene.add_geometry(mesh, node_name=part.name, geom_name=part.name, metadata=dict(extras))
     blob = scene.export(file_type="glb")
     final = Path(path)

@@ -623,6 +623,15 @@ def test_nxtomo_names_the_missing_reference_and_unknown_keys(tmp_path: Path) -> 
         tmp_path / "k.nxs", geometry=geometry_to_json(geo.with_angles(geo.angles[:-1]))
     )
     assert any("keys [7] that NXtomo does not define" in w for w in ds.meta["warnings"])
+    with h5py.File(tmp_path / "k.nxs", "a") as f:
+        keys = f["entry/instrument/detector/image_key"]
+        k = keys[()]
+        k[-1] = -1  # alignment: the contract's key, skipped without a warning
+        keys[...] = k
+    ds = load_dataset(
+        tmp_path / "k.nxs", geometry=geometry_to_json(geo.with_angles(geo.angles[:-1]))
+    )
+    assert not any("does not define" in w for w in ds.meta["warnings"])
     write_nxtomo(tmp_path / "f.nxs", sim.data, THETA, flats=sim.flat)
     with pytest.raises(DatasetError, match=r"has flats \(image_key 1\) but no darks"):
         load_dataset(tmp_path / "f.nxs")

@@ -134,6 +134,14 @@ def test_mesh_glb_nodes_extras_and_metres(tmp_path: Path) -> None:
     np.testing.assert_allclose(bounds[1] - bounds[0], [2e-3] * 3)  # metres
     flat = scene.geometry["label_2"].vertices
     assert np.all(flat[:, 2] == 0) and flat[:, 0].max() == pytest.approx(0.01)
+    # readers take a mesh's extras.units as its coordinate unit: the meshes say metres
+    assert scene.units in ("m", "meters")
+    in_metres = scene.convert_units("m").geometry["label_1"].bounds
+    np.testing.assert_allclose(in_metres[1] - in_metres[0], [2e-3] * 3)
+    mesh_extras = {m["name"]: m["extras"] for m in doc["meshes"]}
+    assert (
+        mesh_extras["label_1"]["geometry_units"] == "mm" and "units" not in mesh_extras["label_1"]
+    )
 
 
 def test_mesh_units_and_bad_parts(tmp_path: Path) -> None:
