@@ -374,18 +374,21 @@ class Store:
     def list_jobs(
         self,
         *,
-        state: str | None = None,
+        state: str | tuple[str, ...] | None = None,
         owner: str | None = None,
         page_size: int = 50,
         page_token: str | None = None,
     ) -> tuple[list[JobRow], str | None]:
-        """Newest first, keyset-paginated on (created, id); returns the page and the next token."""
+        """Newest first, keyset-paginated on (created, id); returns the page and the next token.
+        ``state``: one state or several (any of them)."""
         q = select(JobRow).where(JobRow.parent_id.is_(None))
-        if state is not None:
-            q = q.where(JobRow.state == state)
+        states = (state,) if isinstance(state, str) else state
+        if states:
+            q = q.where(JobRow.state.in_(states))
         if owner is not None:
             q = q.where(JobRow.owner == owner)
-        return self._page(q, JobRow, page_size, page_token, f"jobs|{state}|{owner}")
+        scope = f"jobs|{','.join(states) if states else None}|{owner}"
+        return self._page(q, JobRow, page_size, page_token, scope)
 
     def count_active_on_dataset(self, dataset_id: str) -> int:
         """Jobs (slab children included) still queued or running on ``dataset_id``."""

@@ -7,7 +7,7 @@ import json
 from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Header, Request, Response
+from fastapi import APIRouter, Header, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 
@@ -67,14 +67,15 @@ def list_jobs(
     settings: SettingsDep,
     store: StoreDep,
     storage: StorageDep,
-    state: JobState | None = None,
+    state: Annotated[list[JobState] | None, Query(max_length=6)] = None,
     page_size: PageSize = None,
     page_token: PageToken = None,
 ) -> JobList:
+    """Newest first; ``state`` may be repeated (``?state=queued&state=running``): any of them."""
     size = check_page_size(settings, page_size)
     try:
         rows, token = store.list_jobs(
-            state=state,
+            state=tuple(sorted(set(state))) if state else None,
             owner=None if principal.is_admin else principal.name,
             page_size=size,
             page_token=page_token,

@@ -231,6 +231,29 @@ def test_datasets_listing_pages_through_every_dataset_once(
 
 def test_bad_state_filter_is_422(client: TestClient) -> None:
     assert_problem(client.get("/v1/jobs", params={"state": "sleeping"}), 422, "state")
+    both = {"state": ["succeeded", "sleeping"]}
+    assert_problem(client.get("/v1/jobs", params=both), 422, "state")
+
+
+def test_state_filter_takes_several_states(client: TestClient, dataset: dict[str, Any]) -> None:
+    done = submit_job(client, dataset["id"], "sleep", {"iterations": 1})
+    wait_state(client, done["id"], ("succeeded",))
+    failed = submit_job(client, dataset["id"], "fail", {})
+    wait_state(client, failed["id"], ("failed",))
+
+    def ids(states: list[str]) -> set[str]:
+        items = client.get("/v1/jobs", params={"state": states}).json()["items"]
+        return {job["id"] for job in items}
+
+    assert ids(["succeeded"]) == {done["id"]}
+    assert ids(["succeeded", "failed"]) == {done["id"], failed["id"]}
+    page = client.get("/v1/jobs", params={"state": ["failed", "succeeded"], "page_size": 1})
+    token = page.json()["next_page_token"]
+    rest = client.get(
+        "/v1/jobs", params={"state": ["succeeded", "failed"], "page_size": 1, "page_token": token}
+    )
+    assert rest.status_code == 200  # the same filter, in any order, continues the listing
+    assert_problem(client.get("/v1/jobs", params={"state": "failed", "page_token": token}), 400)
 
 
 def test_unknown_job_is_404_problem(client: TestClient) -> None:
