@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 from pydantic import ValidationError
@@ -17,6 +18,8 @@ from workers.slabs import split_rows
 from workers.storage import Storage
 from workers.store import ActiveLimit, DatasetGone, JobRow, Store, as_utc, new_id
 from workers.tasks import SERVER_PATH_PARAMS
+
+log = logging.getLogger(__name__)
 
 
 def job_public(row: JobRow, storage: Storage) -> JobPublic:
@@ -223,8 +226,8 @@ def submit_job(
             f"dataset {dataset.id} was deleted while the job was being submitted",
             errors=[{"field": "dataset_id", "message": "deleted"}],
         ) from None
+    children: list[JobRow] = []
     if slabs:
-        children = []
         for lo, hi in slabs:
             child = JobRow(
                 id=new_id("slab"),
@@ -243,10 +246,17 @@ def submit_job(
             )
             store.add_job(child)
             children.append(child)
-        for child in children:
-            executor.submit(child.id, queue)
-    else:
-        executor.submit(row.id, queue)
+    try:
+        for job_id in [child.id for child in children] if slabs else [row.id]:
+            executor.submit(job_id, queue)
+    except Exception as exc:  # the broker is unreachable: take the job back, say so
+        log.warning("could not publish job %s: %s", row.id, exc)
+        store.delete_job(row.id)  # children too; a message already sent finds no job and exits
+        raise Problem(
+            503,
+            "the job queue is unreachable; nothing was submitted, retry shortly",
+            headers={"Retry-After": "5"},
+        ) from exc
     return row, True
 
 

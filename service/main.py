@@ -31,7 +31,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         executor = make_executor(settings)
         app.state.executor = executor
         if isinstance(executor, LocalExecutor):
-            resent = recover_on_start(app.state.store, executor)
+            resent = recover_on_start(app.state.store, executor, settings.retention_days)
             if resent:
                 log.info("resubmitted %d queued jobs after a restart", resent)
         supervisor = Supervisor(settings, executor)

@@ -30,9 +30,16 @@ def sha256_file(path: Path) -> str:
 
 
 def file_identity(path: Path) -> dict[str, int]:
-    """What tells a file rewritten in place from the one validated: inode, size, mtime (ns)."""
+    """What tells a file rewritten in place from the one validated: inode, size, mtime and
+    ctime (ns; a writer can put the mtime back, not the ctime, which that very change sets)."""
     st = os.stat(path)
-    return {"dev": st.st_dev, "ino": st.st_ino, "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return {
+        "dev": st.st_dev,
+        "ino": st.st_ino,
+        "size": st.st_size,
+        "mtime_ns": st.st_mtime_ns,
+        "ctime_ns": st.st_ctime_ns,
+    }
 
 
 def media_type(name: str) -> str:

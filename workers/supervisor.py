@@ -80,7 +80,7 @@ def prune_stale_tus_uploads(storage: Storage, older_than_s: float) -> int:
     return removed
 
 
-def recover_on_start(store: Store, executor: Executor) -> int:
+def recover_on_start(store: Store, executor: Executor, retention_days: float = 0.0) -> int:
     """After a restart of a local deployment: queue again the jobs whose worker is gone.
 
     A job whose lease has lapsed is requeued now. One whose lease is still live may belong to a
@@ -90,12 +90,20 @@ def recover_on_start(store: Store, executor: Executor) -> int:
     """
     count = 0
     for row in store.jobs_in_states(("running", "cancelling")):
+        if row.cancel_requested and row.parent_id is None:
+            store.finish(
+                row.id, "cancelled", error=CANCELLED_WORKER_LOST, retention_days=retention_days
+            )
+            continue
         store.requeue(row.id, "server restarted")
     for row in store.jobs_in_states(("queued",)):
         if row.slabs_total == 0:
             executor.submit(row.id, row.queue)
             count += 1
     return count
+
+
+CANCELLED_WORKER_LOST = {"type": "cancelled", "message": "cancel requested; its worker stopped"}
 
 
 class Supervisor(threading.Thread):
@@ -110,6 +118,7 @@ class Supervisor(threading.Thread):
         self._epoch: str | None = None
         self._last_prune = -float("inf")  # the first tick prunes
         self._webhooks: threading.Thread | None = None
+        self._unsent: dict[str, str] = {}  # job id -> queue, for publishes that failed
 
     def run(self) -> None:
         # Learn the broker's epoch at once: a restart before the first tick would go unnoticed.
@@ -135,9 +144,25 @@ class Supervisor(threading.Thread):
             )
             if expires >= now:
                 continue
+            if row.cancel_requested and row.parent_id is None:
+                # its worker died after the cancel: the job ends cancelled, rather than going
+                # back to queued and spending an attempt only to be cancelled at its next claim
+                if self.store.finish(
+                    row.id,
+                    "cancelled",
+                    error=CANCELLED_WORKER_LOST,
+                    retention_days=self.settings.retention_days,
+                ):
+                    log.warning("job %s lost its worker while cancelling; cancelled", row.id)
+                continue
             if self.store.requeue(row.id, "lease expired: worker lost"):
                 log.warning("job %s lost its worker; queued again", row.id)
-                self.executor.submit(row.id, row.queue)
+                self._unsent[row.id] = row.queue
+        for job_id, queue in list(self._unsent.items()):  # new, or failed before: published
+            current = self.store.get_job(job_id)
+            self._unsent.pop(job_id, None)
+            if current is not None and current.state == "queued":
+                self._publish(job_id, queue)
         self._check_broker()
         self._resend_webhooks()
         if time.monotonic() - self._last_prune > self.settings.prune_interval_s:
@@ -146,6 +171,15 @@ class Supervisor(threading.Thread):
                 prune_expired(self.store, self.storage)
             prune_orphan_uploads(self.store, self.storage, ORPHAN_UPLOAD_AGE_S)
             prune_stale_tus_uploads(self.storage, TUS_UPLOAD_EXPIRY_S)
+
+    def _publish(self, job_id: str, queue: str) -> None:
+        """Hand a job to the executor; a failure (broker unreachable) is retried next tick, so a
+        requeued job never waits for a broker restart that may not come."""
+        try:
+            self.executor.submit(job_id, queue)
+        except Exception:
+            log.warning("could not publish job %s; retrying", job_id, exc_info=True)
+            self._unsent[job_id] = queue
 
     def _check_broker(self) -> None:
         try:
@@ -159,7 +193,7 @@ class Supervisor(threading.Thread):
             # queued job; a message that survived only yields a duplicate that exits at once.
             for row in self.store.jobs_in_states(("queued",)):
                 if row.slabs_total == 0:
-                    self.executor.submit(row.id, row.queue)
+                    self._publish(row.id, row.queue)
             log.warning("broker restarted: queued jobs sent again")
         self._epoch = epoch
 

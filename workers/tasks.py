@@ -195,6 +195,11 @@ def run_job(job_id: str, settings: Settings) -> JobOutcome:
         )
     if claim == "exhausted":
         row = store.get_job(job_id)
+        if row is not None and row.cancel_requested:  # the cancel is what was asked for
+            err = {"type": "cancelled", "message": "cancel requested; its worker stopped"}
+            if store.finish(job_id, "cancelled", error=err, retention_days=settings.retention_days):
+                _after_final(store, storage, settings, job_id)
+            return JobOutcome(job_id=job_id, outcome="cancelled")
         attempts = row.attempts if row else settings.max_attempts
         err = {"type": "WorkerLost", "message": f"the worker died {attempts} times; giving up"}
         if store.finish(job_id, "failed", error=err, retention_days=settings.retention_days):

@@ -378,12 +378,24 @@ def _check_energies(f: h5py.File, energies: np.ndarray, data_shape: tuple[int, .
         )
 
 
+def _check_virtual(dset: h5py.Dataset) -> None:
+    """A virtual dataset mapping a virtual dataset of its own file makes HDF5 recurse until
+    the process dies: refused before it is read."""
+    from algorithms.io.h5refs import VirtualCycle, check_virtual_sources
+
+    try:
+        check_virtual_sources(dset)
+    except VirtualCycle as exc:
+        raise DatasetError(str(exc)) from None
+
+
 def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError | None) -> _Source:
     data = f["exchange/data"]
     if not isinstance(data, h5py.Dataset):
         raise DatasetError("/exchange/data is not a dataset")
     if data.shape is None:
         raise DatasetError("/exchange/data has an empty (null) dataspace")
+    _check_virtual(data)
     theta = None
     if "exchange/theta" in f:
         theta, unit = _read_angles(f["exchange/theta"], "/exchange/theta")
@@ -394,6 +406,9 @@ def _open_exchange(f: h5py.File, geometry_in_file: dict[str, Any] | DatasetError
         _check_energies(f, energies, data.shape)
     white = f.get("exchange/data_white")
     dark = f.get("exchange/data_dark")
+    for field_ref in (white, dark):
+        if isinstance(field_ref, h5py.Dataset):
+            _check_virtual(field_ref)
     if (white is None) != (dark is None):
         missing = "data_dark" if dark is None else "data_white"
         raise DatasetError(f"/exchange/{missing} is missing (raw data need both flats and darks)")
@@ -445,6 +460,7 @@ def _open_nxtomo(
     keys_ds = _nx_get(root, "image_key", overrides)
     if data.shape is None:
         raise DatasetError(f"NXtomo {data.name} has an empty (null) dataspace")
+    _check_virtual(data)
     keys = _read_numbers(keys_ds, keys_ds.name, "image keys").astype(np.int64)
     angles, unit = _read_angles(angles_ds, angles_ds.name)
     if data.ndim != 3:

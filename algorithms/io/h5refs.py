@@ -178,8 +178,9 @@ def _refusal(ref: ExternalReference, real_roots: list[Path]) -> str:
         for candidate in _earlier_candidates(ref):
             if candidate.exists() and candidate.resolve() != ref.target:
                 return (
-                    f"by the relative name {ref.name!r}, which HDF5 would find as {candidate} "
-                    f"before {ref.target}; write the absolute path"
+                    f"by the relative name {ref.name!r}, which HDF5 may resolve to {candidate} "
+                    f"(its search path or the server's working directory) instead of "
+                    f"{ref.target}; write the absolute path"
                 )
     return ""
 

@@ -583,19 +583,13 @@ def test_hdf5_references_to_other_files_cannot_read_outside_what_a_client_may(
     inside = _stub_referring_to(shared / "inside.h5", inside_target, kind)
     response = client.post("/v1/datasets", json={"path": str(inside)})
     assert response.status_code == 201, response.text
-    # repointed after registration, its modification time put back: the worker refuses it at
-    # job time (by its new target, or by its changed size, whichever HDF5's allocation gives)
-    before = inside.stat()
-    _stub_referring_to(inside, secret, kind)
-    os.utime(inside, ns=(before.st_atime_ns, before.st_mtime_ns))
+    # its target repointed after registration (the stub itself untouched): the worker checks
+    # the references again at job time
+    os.replace(inside_target, shared / "kept.h5")
+    os.symlink(secret, inside_target)
     job = submit_job(client, response.json()["id"], "fbp")
     final = wait_state(client, job["id"], ("succeeded", "failed"))
-    if inside.stat().st_size == response.json()["size"]:
-        assert (
-            final["state"] == "failed" and "outside the allowed roots" in final["error"]["message"]
-        )
-    else:
-        assert final["state"] == "failed" and "changed since" in final["error"]["message"]
+    assert final["state"] == "failed" and "outside the allowed roots" in final["error"]["message"]
 
 
 def test_upload_answers_with_warnings_for_likely_mistakes(

@@ -66,7 +66,7 @@ def test_relative_links_are_followed_only_to_the_file_they_name(
     )
     assert job["state"] == "succeeded", job.get("error")
     write_dx(elsewhere / "data_000001.h5", seed=5)  # a same-named file where HDF5 looks first
-    assert_problem(_register(client, master), 403, "would find as")
+    assert_problem(_register(client, master), 403, "may resolve to")
     escaping = _linking(shared / "up.h5", "../outside.h5", frames)
     write_dx(tmp_path / "outside.h5")
     assert_problem(_register(client, escaping), 403, "outside the allowed roots")
@@ -173,8 +173,10 @@ def test_a_registered_file_swapped_or_rewritten_after_registration_fails_its_job
 
     path2 = write_dx(shared / "scan2.h5")
     rewritten = _register(client, path2).json()
+    before = path2.stat()
     with h5py.File(path2, "r+") as fh:
         fh["exchange/data"][...] *= 5  # in place: same size
+    os.utime(path2, ns=(before.st_atime_ns, before.st_mtime_ns))  # and the mtime put back
     assert path2.stat().st_size == rewritten["size"]
     job = wait_state(
         client, submit_job(client, rewritten["id"], "fbp")["id"], ("succeeded", "failed")
