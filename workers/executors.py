@@ -9,7 +9,8 @@ import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from typing import Protocol
+from pathlib import Path
+from typing import Any, Protocol
 
 from workers.settings import Settings
 from workers.store import Store
@@ -52,6 +53,34 @@ class Executor(Protocol):
         """An id that changes when the broker restarted (messages may be lost); None if n/a."""
 
     def shutdown(self) -> None: ...
+
+
+def _process_gone(proc: Any) -> bool:
+    """Whether a pool process has ended. ``is_alive()`` cannot say: the pool's own manager
+    thread reaps its processes after a shutdown, and a process reaped by another thread reads
+    as alive for ever (``waitpid`` then fails and multiprocessing takes that for "running")."""
+    if proc.exitcode is not None:
+        return True
+    try:
+        os.kill(proc.pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:  # a zombie has ended; its parent has only not reaped it yet
+        return Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _wait_gone(processes: list[Any], timeout: float) -> bool:
+    """Wait up to ``timeout`` seconds for every process to end; whether they all did."""
+    deadline = time.monotonic() + timeout
+    while not all(_process_gone(p) for p in processes):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
 
 
 class LocalExecutor:
@@ -136,15 +165,13 @@ class LocalExecutor:
         processes = list((getattr(self._pool, "_processes", None) or {}).values())
         self._pool.shutdown(wait=False, cancel_futures=True)
         for proc in processes:
-            if proc.is_alive():
+            if not _process_gone(proc):
                 proc.terminate()
-        for proc in processes:
-            proc.join(timeout=5.0)
+        _wait_gone(processes, 5.0)
         for proc in processes:  # deaf to SIGTERM (e.g. inside a compiled kernel): make sure
-            if proc.is_alive():
+            if not _process_gone(proc):
                 proc.kill()
-                proc.join(timeout=2.0)
-        if any(proc.is_alive() for proc in processes):
+        if not _wait_gone(processes, 2.0):
             return  # still there: leave its job to the lease check of the next start
         store = Store(self.settings.store_url)
         for job_id in inflight:

@@ -111,3 +111,22 @@ def test_a_submission_the_broker_does_not_take_is_503_and_withdrawn(
         monkeypatch.undo()
         retried = client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "k1"})
         assert retried.status_code == 202 and "idempotent-replayed" not in retried.headers
+
+
+def test_a_pool_process_reaped_by_another_thread_counts_as_gone() -> None:
+    """The pool's manager thread reaps its processes at shutdown; multiprocessing then reports
+    them alive for ever, which made a stop leave its jobs running (1 stop in 5 or 10)."""
+    import multiprocessing
+    import os
+    import threading
+    import time
+
+    from workers.executors import _process_gone
+
+    proc = multiprocessing.get_context("fork").Process(target=time.sleep, args=(0.05,))
+    proc.start()
+    reaper = threading.Thread(target=os.waitpid, args=(proc.pid, 0))
+    reaper.start()
+    reaper.join(timeout=5)
+    assert proc.is_alive()  # what multiprocessing says of a process reaped elsewhere
+    assert _process_gone(proc)
