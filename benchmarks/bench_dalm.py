@@ -29,6 +29,7 @@ from algorithms.phantoms.materials import material_phantoms
 from algorithms.recon.sart import sart
 from algorithms.recon.tv import tv
 from algorithms.simulate import default_geometry, simulate_dataset
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).parent / "results" / "dalm.json"
 PAPER_TABLE_I = {  # eta: (SART psnr, TVR-DART psnr, DALM psnr, SART ssim, TVR-DART ssim, DALM ssim)
@@ -301,6 +302,7 @@ def main() -> None:
     )
     parser.add_argument("--merge", nargs="+", type=Path, help="merge these result files into --out")
     args = parser.parse_args()
+    args.out = results_path(args.out, RESULTS, args.quick)
     if args.merge:
         merge(args.merge, args.out)
         return

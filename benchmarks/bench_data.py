@@ -35,6 +35,7 @@ from algorithms.io.exchange import write_data_exchange, write_simulated
 from algorithms.io.outputs import read_volume
 from algorithms.metrics import psnr, ssim
 from algorithms.simulate import SimulationRequest, default_geometry, simulate
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "data.json"
 
@@ -225,6 +226,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small sizes, one repeat")
     args = parser.parse_args()
+    out = results_path(RESULTS, RESULTS, args.quick)
     torch.set_num_threads(2)
     size = 128 if args.quick else 256
     repeats = 1 if args.quick else 3
@@ -269,9 +271,9 @@ def main() -> None:
             print(
                 f"{r['algorithm']:24s} {r['psnr']:7.2f} {r['ssim']:7.3f} {r['seconds']:8.2f} {ratio} {vs}"
             )
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
-    print(f"\nwrote {RESULTS}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
+    print(f"\nwrote {out}")
 
 
 if __name__ == "__main__":

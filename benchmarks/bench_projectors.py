@@ -29,6 +29,7 @@ from algorithms.operators.projector import Method, make_projector
 from algorithms.phantoms.analytic import line_integrals, rasterize
 from algorithms.phantoms.shepp_logan import shepp_logan_3d_phantom, shepp_logan_phantom
 from algorithms.rays import ray_bundle
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "projectors.json"
 
@@ -145,6 +146,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--quick", action="store_true", help="smaller problems, fewer repeats")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    args.out = results_path(args.out, RESULTS, args.quick)
     torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     n2, n3, repeats = (128, 48, 3) if args.quick else (256, 128, 11)
     grid2 = VolumeGrid(shape=(n2, n2), voxel_size=(1.0, 1.0))

@@ -51,6 +51,7 @@ from algorithms.phantoms.materials import material_phantoms
 from algorithms.phantoms.shepp_logan import shepp_logan_phantom
 from algorithms.rays import ray_bundle
 from algorithms.recon import cgls, fbp, sart, sirt, tv
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "recon.json"
 TV_GAIN = 1.6
@@ -291,6 +292,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--threads", type=int, default=1, help="torch/numba threads (default 1)")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args(argv)
+    args.out = results_path(args.out, RESULTS, args.quick)
     torch.set_num_threads(args.threads)
     numba.set_num_threads(min(args.threads, numba.config.NUMBA_NUM_THREADS))
     with_astra = _astra.astra_available()

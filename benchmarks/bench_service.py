@@ -38,6 +38,8 @@ from typing import Any
 import httpx
 import numpy as np
 
+from benchmarks.paths import results_path
+
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results" / "service.json"
 REDIS = "redis://127.0.0.1:6379/12"
@@ -455,6 +457,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
+    out = results_path(RESULTS, RESULTS, args.quick)
     jobs = 10 if args.quick else 30
     upload_gb = 0.25 if args.quick else 2.0
     root = Path(tempfile.mkdtemp(prefix="bench-service-"))
@@ -513,9 +516,9 @@ def main() -> None:
     finally:
         shutil.rmtree(root, ignore_errors=True)
     print_table(result)
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {RESULTS}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(f"\nwrote {out}")
 
 
 def print_table(r: dict[str, Any]) -> None:

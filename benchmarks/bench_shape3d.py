@@ -55,6 +55,7 @@ from algorithms.shape3d.phantoms import (
 )
 from algorithms.shape3d.raycast import raycast_mesh
 from algorithms.shape3d.reconstruct import ShapeOptions, reconstruct_shape
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "shape3d.json"
 TV_GAIN = 1.6
@@ -407,6 +408,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", type=Path, default=RESULTS, help="results file")
     args = ap.parse_args(argv)
+    args.out = results_path(args.out, RESULTS, args.quick)
     torch.set_num_threads(args.threads)
     results: dict[str, Any] = {
         "quick": args.quick,

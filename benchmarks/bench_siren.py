@@ -56,6 +56,7 @@ from algorithms.phantoms.labelled import LabelledPhantom
 from algorithms.phantoms.materials import material_phantoms
 from algorithms.rays import ray_bundle
 from algorithms.recon import sirt, tv
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).resolve().parent / "results" / "siren.json"
 PHANTOMS = {"simple": "two_materials", "fine": "fine_features", "foam": "foam"}
@@ -608,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--results", type=Path, default=RESULTS, help="JSON file to (re)write")
     args = parser.parse_args(argv)
+    args.results = results_path(args.results, RESULTS, args.quick)
     _OUTPUT[0] = args.results
     args.size = args.size or (128 if args.quick else 512)
     args.phantoms = args.phantoms or (["fine"] if args.quick else ["fine", "simple", "foam"])

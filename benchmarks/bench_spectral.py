@@ -40,6 +40,7 @@ from algorithms.spectral.screening import (
     classify_scan,
     reconstruct_scan,
 )
+from benchmarks.paths import results_path
 
 RESULTS = Path(__file__).parent / "results" / "spectral.json"
 LAMBDAS = {"linf_vtv": [0.1, 0.3, 1.0], "tnv": [1.0, 3.0, 10.0], "tv": [3.0, 10.0, 30.0]}
@@ -411,6 +412,7 @@ def main(argv: list[str] | None = None) -> int:
         help="comma list of sections to skip (quality,noisy,classification,speed)",
     )
     args = parser.parse_args(argv)
+    args.out = results_path(args.out, RESULTS, args.quick)
     torch.set_num_threads(args.threads)
     size = args.size or (64 if args.quick else 128)
     cap = args.cap if args.cap is not None else (100 if args.quick else None)

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -180,6 +181,12 @@ def main(args: argparse.Namespace) -> int:
         return _fail("-o FILE.h5 is needed")
     if args.output.is_dir():
         return _fail(f"-o {args.output} is a directory; give a file name such as scan.h5")
+    try:  # a folder that cannot be made or written is a usage error, found before the run
+        args.output.absolute().parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=args.output.absolute().parent):
+            pass
+    except OSError as exc:
+        return _fail(f"-o {args.output}: its folder cannot be written ({exc.strerror or exc})")
     is3d = _is_3d(args.phantom)
     try:
         geometry = _geometry(args, is3d)

@@ -297,6 +297,10 @@ def calibrate(
 
 
 CALIBRATION_MAX_SELF_ERROR = 0.25  # a reference read back this far off: the scan is unusable
+# The references read back this far off on average: they disagree with one another (a wrong
+# density the fit absorbs into n and c). Sound calibrations read back within 0.1-0.6 % (noisy
+# simulated LACs, reconstructed scans); one density off by half, 4-12 %.
+CALIBRATION_MAX_MEAN_ERROR = 0.03
 
 
 def _check_self_consistency(
@@ -319,6 +323,17 @@ def _check_self_consistency(
                 f"for {rho[k]:.3f}, Zeff {z_est[k]:.2f} for {z[k]:.2f}): its ROI or its material "
                 "is probably wrong"
             )
+    rho_err = np.abs(rho_est - rho) / rho
+    z_err = np.abs(z_est - z) / z
+    mean_error = max(float(np.mean(rho_err)), float(np.mean(z_err)))
+    if mean_error > CALIBRATION_MAX_MEAN_ERROR:
+        worst = int(np.argmax(np.maximum(rho_err, z_err)))
+        raise ValueError(
+            f"the references read back {100 * mean_error:.1f} % off on average (sound ones: "
+            f"under 1 %; most off: {references[worst].name!r}, "
+            f"{100 * max(rho_err[worst], z_err[worst]):.0f} %): they disagree with one another, "
+            "probably a wrong density, composition or ROI"
+        )
 
 
 def _calibration_warnings(n_fit: float, fitted: bool, z_refs: np.ndarray) -> list[str]:

@@ -230,6 +230,8 @@ def test_outputs_that_cannot_be_written_exit_2_before_any_work(
     target = ["reconstruct", str(dataset), "--algorithm", "fbp", "-o", "/proc/tomoseg/x"]
     code, _, err = _run(target, capsys)  # /proc refuses new folders, even to root
     assert code == 2 and "cannot create the folder" in err
+    code, _, err = _run(["simulate", "shepp_logan", "-o", "/proc/x.h5", "--size", "16"], capsys)
+    assert code == 2 and "cannot be written" in err
     code, _, err = _run(["simulate", "shepp_logan", "-o", str(tmp_path)], capsys)
     assert code == 2 and "is a directory" in err
     code, _, err = _run(

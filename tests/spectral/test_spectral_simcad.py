@@ -214,3 +214,24 @@ def test_calibration_warns_when_n_sits_at_its_search_bound() -> None:
     assert not any("edge" in w for w in typical)
     assert any("Zeff 6.00-8.30" in w for w in typical)
     assert not any("edge" in w for w in _calibration_warnings(2.5, False, z))  # n given, not fitted
+
+
+def test_a_reference_with_a_wrong_density_is_refused_even_when_the_fit_absorbs_it():
+    """Three references, PTFE given at half its density: n runs to the edge of its range and
+    no single reference reads back 25 % off, but together they read back 9-12 % off (sound
+    ones: under 1 %), so the calibration is refused; the same references, right, are fine."""
+    rng = np.random.default_rng(3)
+
+    def references(ptfe_density_factor: float) -> list[Reference]:
+        out = []
+        for name in ("Graphite", "PTFE", "Water"):
+            mat = find_material(name)
+            lac = mat.lac(EDGES) * (1 + 0.02 * rng.standard_normal(len(CENTERS)))
+            factor = ptfe_density_factor if name == "PTFE" else 1.0
+            out.append(Reference(mat.name, mat.composition, mat.density * factor, lac))
+        return out
+
+    with pytest.raises(ValueError, match="disagree with one another"):
+        calibrate(references(1.1 / 2.16), CENTERS, energy_edges_kev=EDGES)
+    sound = calibrate(references(1.0), CENTERS, energy_edges_kev=EDGES)
+    assert sound.residuals["rho_e_mean_abs_relative"] < 0.01
