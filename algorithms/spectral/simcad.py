@@ -255,7 +255,9 @@ def calibrate(
     model = rho[:, None] * (z[:, None] ** (n_fit - 1.0) * p[None] + c[None])
     a, b, _ = solve_ab(lac, p, c)
     rho_est, z_est = rho_z_from_ab(a, b, n_fit)
-    _check_self_consistency(references, rho, z, rho_est, z_est)
+    _check_self_consistency(
+        references, rho, z, rho_est, z_est, n_unconstrained=n_at_edge(n_fit, n is None)
+    )
     materials = []
     for k, r in enumerate(references):
         materials.append(
@@ -279,7 +281,8 @@ def calibrate(
         "classification_rms_relative": misfit,
         "rho_e_mean_abs_relative": float(np.mean(np.abs(rho_est - rho) / rho)),
         "z_eff_mean_abs_relative": float(np.mean(np.abs(z_est - z) / z)),
-        "warnings": _calibration_warnings(n_fit, n is None, z),
+        "warnings": _calibration_warnings(n_fit, n is None, z)
+        + _read_back_warning(mean_read_back_error(rho, z, rho_est, z_est)),
     }
     return Calibration(
         p=p,
@@ -297,14 +300,20 @@ def calibrate(
 
 
 CALIBRATION_MAX_SELF_ERROR = 0.25  # a reference read back this far off: the scan is unusable
-# The references read back this far off on average: they disagree with one another (a wrong
-# density the fit absorbs into n and c). Sound calibrations read back within 0.1-0.6 % (noisy
-# simulated LACs, reconstructed scans); one density off by half, 4-12 %.
+# The references read back this far off on average: a warning, and a refusal when n also ran
+# to the edge of its range (the references disagree with one another: a wrong density the fit
+# absorbed into n). Measured: sound 36-view scans 0.07-0.4 %, a sound 7-view scan 3.4 % (n 3.0);
+# PTFE at half its density 4.4 % (36 views) and 7.0 % (7 views), both with n at 2.50, the edge.
 CALIBRATION_MAX_MEAN_ERROR = 0.03
 
 
 def _check_self_consistency(
-    references: list[Any], rho: np.ndarray, z: np.ndarray, rho_est: np.ndarray, z_est: np.ndarray
+    references: list[Any],
+    rho: np.ndarray,
+    z: np.ndarray,
+    rho_est: np.ndarray,
+    z_est: np.ndarray,
+    n_unconstrained: bool = False,
 ) -> None:
     """Refuse a calibration that cannot read its own references back: a fit that is not
     finite or positive (e.g. two ROIs swapped), or one reference more than 25 % off (an ROI on
@@ -323,24 +332,49 @@ def _check_self_consistency(
                 f"for {rho[k]:.3f}, Zeff {z_est[k]:.2f} for {z[k]:.2f}): its ROI or its material "
                 "is probably wrong"
             )
-    rho_err = np.abs(rho_est - rho) / rho
-    z_err = np.abs(z_est - z) / z
-    mean_error = max(float(np.mean(rho_err)), float(np.mean(z_err)))
-    if mean_error > CALIBRATION_MAX_MEAN_ERROR:
+    if (
+        n_unconstrained
+        and mean_read_back_error(rho, z, rho_est, z_est) > CALIBRATION_MAX_MEAN_ERROR
+    ):
+        rho_err, z_err = np.abs(rho_est - rho) / rho, np.abs(z_est - z) / z
         worst = int(np.argmax(np.maximum(rho_err, z_err)))
         raise ValueError(
-            f"the references read back {100 * mean_error:.1f} % off on average (sound ones: "
-            f"under 1 %; most off: {references[worst].name!r}, "
+            f"the references read back "
+            f"{100 * mean_read_back_error(rho, z, rho_est, z_est):.1f} % off on average and n "
+            f"ran to the edge of its search range (most off: {references[worst].name!r}, "
             f"{100 * max(rho_err[worst], z_err[worst]):.0f} %): they disagree with one another, "
             "probably a wrong density, composition or ROI"
         )
+
+
+def mean_read_back_error(
+    rho: np.ndarray, z: np.ndarray, rho_est: np.ndarray, z_est: np.ndarray
+) -> float:
+    """The larger of the mean relative ρe and Zeff errors of the references read back."""
+    return max(float(np.mean(np.abs(rho_est - rho) / rho)), float(np.mean(np.abs(z_est - z) / z)))
+
+
+def n_at_edge(n_fit: float, fitted: bool) -> bool:
+    """Whether the bounded search for n stopped at (within 5 % of) an edge of its range."""
+    lo, hi = N_BOUNDS
+    return fitted and min(n_fit - lo, hi - n_fit) < 0.05 * (hi - lo)
+
+
+def _read_back_warning(mean_error: float) -> list[str]:
+    if mean_error <= CALIBRATION_MAX_MEAN_ERROR:
+        return []
+    return [
+        f"the references read back {100 * mean_error:.1f} % off on average (sound scans: under "
+        "1 %): a noisy or few-view reference scan, or a reference's density or ROI is off; "
+        "screening inherits this error"
+    ]
 
 
 def _calibration_warnings(n_fit: float, fitted: bool, z_refs: np.ndarray) -> list[str]:
     """What a screening operator should know before trusting this calibration."""
     warnings = []
     lo, hi = N_BOUNDS
-    if fitted and min(n_fit - lo, hi - n_fit) < 0.05 * (hi - lo):
+    if n_at_edge(n_fit, fitted):
         # the bounded search stopped at its edge: the references do not pin n down (too few
         # views or too much noise), and Zeff away from the references' range will be biased
         warnings.append(

@@ -218,7 +218,7 @@ def test_calibration_warns_when_n_sits_at_its_search_bound() -> None:
 
 def test_a_reference_with_a_wrong_density_is_refused_even_when_the_fit_absorbs_it():
     """Three references, PTFE given at half its density: n runs to the edge of its range and
-    no single reference reads back 25 % off, but together they read back 9-12 % off (sound
+    no single reference reads back 25 % off, but together they read back about 9 % off (sound
     ones: under 1 %), so the calibration is refused; the same references, right, are fine."""
     rng = np.random.default_rng(3)
 
