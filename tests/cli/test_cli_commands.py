@@ -290,17 +290,3 @@ def test_simulate_warns_when_the_phantom_outgrows_a_thin_volume(
         ["simulate", "shepp_logan_3d", "-o", str(tmp_path / "c.h5"), "--size", "16"], capsys
     )
     assert code == 0 and json.loads(out)["warnings"] == []  # a cube holds the whole phantom
-
-
-def test_a_self_mapping_virtual_dataset_exits_2_not_a_crash(tmp_path: Path, capsys) -> None:
-    import h5py
-    import numpy as np
-
-    path = tmp_path / "self.h5"
-    with h5py.File(path, "w") as fh:
-        fh["exchange/theta"] = np.linspace(0, 180, 8, endpoint=False)
-        layout = h5py.VirtualLayout(shape=(8, 1, 16), dtype=np.float32)
-        layout[...] = h5py.VirtualSource(".", "exchange/data", shape=(8, 1, 16))
-        fh.create_virtual_dataset("exchange/data", layout)
-    code, _, err = _run(["reconstruct", str(path), "-a", "fbp", "-o", str(tmp_path / "o")], capsys)
-    assert code == 2 and "itself virtual" in err

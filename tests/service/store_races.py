@@ -46,21 +46,23 @@ def _dataset(store: Store) -> str:
     return row.id
 
 
-def _job(dataset_id: str | None = None) -> JobRow:
-    return JobRow(
-        id=new_id("job"),
-        owner="k",
-        algorithm="sleep",
-        algorithm_version="1",
-        params={},
-        progress={},
-        dataset_id=dataset_id,
-        state="queued",
-    )
+def job_row(dataset_id: str | None = None, **fields: Any) -> JobRow:
+    """A diagnostic ``sleep`` job of owner ``k``, queued unless ``fields`` say otherwise."""
+    values: dict[str, Any] = {
+        "id": new_id("job"),
+        "owner": "k",
+        "algorithm": "sleep",
+        "algorithm_version": "1",
+        "params": {},
+        "progress": {},
+        "dataset_id": dataset_id,
+        "state": "queued",
+    }
+    return JobRow(**(values | fields))
 
 
 def check_active_limit_holds_under_concurrent_submissions(store: Store) -> None:
-    results = run_together([lambda: store.add_job(_job(), max_active=3) for _ in range(16)])
+    results = run_together([lambda: store.add_job(job_row(), max_active=3) for _ in range(16)])
     accepted = [r for r in results if isinstance(r, JobRow)]
     assert len(accepted) == 3, results
     assert all(isinstance(r, ActiveLimit) for r in results if not isinstance(r, JobRow))
@@ -68,7 +70,7 @@ def check_active_limit_holds_under_concurrent_submissions(store: Store) -> None:
 
 def check_cancel_of_a_queued_job_never_races_its_claim(store: Store, rounds: int = 30) -> None:
     for _ in range(rounds):
-        job = store.add_job(_job())
+        job = store.add_job(job_row())
         cancel, claim = run_together(
             [
                 lambda job_id=job.id: store.request_cancel(job_id),
@@ -88,7 +90,7 @@ def check_a_dataset_delete_and_a_submission_never_both_win(store: Store, rounds:
         dataset_id = _dataset(store)
         results = run_together(
             [lambda ds=dataset_id: store.mark_deleting(ds)]
-            + [lambda ds=dataset_id: store.add_job(_job(ds)) for _ in range(3)]
+            + [lambda ds=dataset_id: store.add_job(job_row(ds)) for _ in range(3)]
         )
         active, added = results[0], [r for r in results[1:] if isinstance(r, JobRow)]
         if active == 0:  # the DELETE goes on: no job got in before or after it

@@ -113,6 +113,9 @@ def test_a_virtual_dataset_mapping_itself_is_422_not_a_crash(
     assert_problem(upload(client, path), 422, "itself virtual")
     assert_nothing_stored(client, settings)
     assert client.get("/healthz").status_code == 200
+    from service.cli import main  # the command line reads it through the same reader
+
+    assert main(["reconstruct", str(path), "-a", "fbp", "-q", "-o", str(tmp_path / "o")]) == 2
 
 
 def test_declared_giant_lists_and_flat_stacks_are_refused_before_reading(

@@ -8,10 +8,11 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from store_races import job_row
 from svc_helpers import assert_problem, upload, write_dx
 
 from workers.settings import Settings
-from workers.store import JobRow, Store, new_id, utcnow
+from workers.store import JobRow, Store, utcnow
 from workers.supervisor import Supervisor, recover_on_start
 
 
@@ -41,20 +42,14 @@ class FlakyBroker:
 
 
 def _lapsed(store: Store, cancel: bool = False) -> str:
-    row = JobRow(
-        id=new_id("job"),
-        owner="k",
-        algorithm="sleep",
-        algorithm_version="1",
-        params={},
-        progress={},
-        state="running",
+    """A job whose worker died: running (or cancelling), its lease lapsed 5 s ago."""
+    row = job_row(
+        state="cancelling" if cancel else "running",
         attempts=1,
         lease_owner="dead-worker",
         lease_expires=utcnow() - timedelta(seconds=5),
         cancel_requested=cancel,
     )
-    row.state = "cancelling" if cancel else "running"
     store.add_job(row)
     return row.id
 
