@@ -212,7 +212,11 @@ def run(ctx: JobContext, params: ClassicParams) -> dict[str, Any]:
         raise DatasetError(
             f"sart: subsets={params.subsets} exceeds the dataset's {ds.geometry.num_angles} angles"
         )
-    ctx.progress(stage="load", fraction=_LOAD, message=f"data {list(ds.data.shape)}")
+    # the data are in; what follows until the first iteration is the algorithm's own setup
+    # (projector plans, step sizes by power iteration: seconds on a 3D grid), not loading
+    ctx.progress(
+        stage="setup", fraction=_LOAD, message=f"data {list(ds.data.shape)}; preparing {name}"
+    )
     volume, records, extra = reconstruct(name, params, ds.geometry, ds.data, ctx.callback)
     # FBP builds no projector; one just for the residual would cost more than the FBP itself
     residual = (
