@@ -148,8 +148,10 @@ def discard(storage: Storage, dataset_id: str) -> None:
     shutil.rmtree(storage.dataset_dir(dataset_id), ignore_errors=True)
 
 
-def resolve_registration(path_text: str, roots: list[Path]) -> Path:
-    """The real file a registration names, only inside an allowed root (symlinks resolved first)."""
+def resolve_registration(path_text: str, roots: list[Path], data_dir: Path | None = None) -> Path:
+    """The real file a registration names, only inside an allowed root (symlinks resolved first)
+    and never inside the service's own ``data_dir`` (other owners' uploads and artifacts live
+    there, whatever root contains it)."""
     if not roots:
         raise Problem(403, "registration of shared files is disabled (set TOMOSEG_ALLOWED_ROOTS)")
     if "\x00" in path_text:
@@ -166,6 +168,8 @@ def resolve_registration(path_text: str, roots: list[Path]) -> Path:
     # not it exists (no probing of the server's file system).
     if not any(candidate.resolve().is_relative_to(r) for r in root_reals):
         raise Problem(403, f"{path_text} is outside the allowed roots")
+    if data_dir is not None and candidate.resolve().is_relative_to(Path(data_dir).resolve()):
+        raise Problem(403, f"{path_text} is inside the service's data folder, which is not shared")
     try:
         real = candidate.resolve(strict=True)
     except (OSError, RuntimeError):

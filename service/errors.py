@@ -114,7 +114,7 @@ def install(app: FastAPI) -> None:
         errors = validation_errors(raw, request_source=True)
         detail = "; ".join(f"{e['field']}: {e['message']}" for e in errors[:5])
         # A malformed header (e.g. an over-long Idempotency-Key) is a bad request, not bad data.
-        status = 400 if raw and all(err.get("loc", ("",))[0] == "header" for err in raw) else 422
+        status = 400 if any(err.get("loc", ("",))[0] == "header" for err in raw) else 422
         return problem_response(status, detail, request, errors=errors)
 
     @app.exception_handler(StarletteHTTPException)

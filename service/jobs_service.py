@@ -338,7 +338,7 @@ def _check_server_paths(params: dict[str, Any], settings: Settings) -> None:
         if not isinstance(value, str) or not value:
             continue
         try:
-            resolve_registration(value, settings.allowed_roots)
+            resolve_registration(value, settings.allowed_roots, settings.data_dir)
         except Problem as exc:
             detail = exc.detail
             if exc.status == 403 and not settings.allowed_roots:

@@ -131,7 +131,12 @@ def _check_server_paths(params: dict[str, Any], settings: Settings) -> None:
             real = Path(value).resolve(strict=True)
         except (OSError, RuntimeError):
             raise ValueError(f"params.{key}: {value} does not exist any more") from None
-        if not any(real.is_relative_to(root) for root in roots) or not real.is_file():
+        inside_data = real.is_relative_to(Path(settings.data_dir).resolve())
+        if (
+            not any(real.is_relative_to(root) for root in roots)
+            or not real.is_file()
+            or inside_data
+        ):
             raise ValueError(
                 f"params.{key}: {value} now leads outside the allowed roots or to no regular file"
             )

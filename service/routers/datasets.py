@@ -73,7 +73,7 @@ async def create_dataset(
                 422, "; ".join(f"{e['field']}: {e['message']}" for e in errors), errors=errors
             ) from exc
         geometry = parse_geometry_field(body.geometry)
-        real = resolve_registration(body.path, settings.allowed_roots)
+        real = resolve_registration(body.path, settings.allowed_roots, settings.data_dir)
         dataset_id, folder = new_dataset_dir(storage)
         folder.rmdir()  # registered files are not ours: no folder
         row = await finalize_dataset(

@@ -18,7 +18,7 @@ from typing import Any
 from fastapi import APIRouter, Request, Response
 from starlette.requests import ClientDisconnect
 
-from service.auth import Submitter
+from service.auth import Principal, Submitter
 from service.datasets_service import finalize_dataset, new_dataset_dir, parse_geometry_field
 from service.deps import StorageDep, StoreDep
 from service.errors import TUS_RESUMABLE, Problem, remove_or_503
@@ -51,14 +51,15 @@ def _meta_path(storage: Storage, upload_id: str) -> Path:
     return storage.upload_path(upload_id).with_suffix(".json")
 
 
-def _load(storage: Storage, upload_id: str, owner: str) -> dict[str, Any]:
+def _load(storage: Storage, upload_id: str, principal: Principal) -> dict[str, Any]:
+    """The upload's metadata, for its owner or an admin (404 for anyone else, as for no upload)."""
     if not upload_id.startswith("up_") or "/" in upload_id:
         raise Problem(404, f"no upload {upload_id!r}")
     try:
         meta = json.loads(_meta_path(storage, upload_id).read_text())
     except (OSError, ValueError):
         raise Problem(404, f"no upload {upload_id!r}") from None
-    if meta["owner"] != owner and owner != "*":
+    if meta["owner"] != principal.name and not principal.is_admin:
         raise Problem(404, f"no upload {upload_id!r}")
     return meta
 
@@ -148,7 +149,7 @@ def tus_create(
 def tus_head(
     upload_id: str, principal: Submitter, settings: SettingsDep, storage: StorageDep
 ) -> Response:
-    meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+    meta = _load(storage, upload_id, principal)
     offset = meta["length"] if meta["dataset_id"] else storage.upload_path(upload_id).stat().st_size
     headers = {
         "Tus-Resumable": TUS_VERSION,
@@ -162,7 +163,7 @@ def tus_head(
 @router.get("/{upload_id}")
 def upload_status(upload_id: str, principal: Submitter, storage: StorageDep) -> dict[str, Any]:
     """Not part of tus: the offset, length and (once complete) the dataset id."""
-    meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+    meta = _load(storage, upload_id, principal)
     path = storage.upload_path(upload_id)
     offset = meta["length"] if meta["dataset_id"] else path.stat().st_size
     return {
@@ -186,9 +187,9 @@ async def tus_patch(
     _require_tus(request)
     if request.headers.get("content-type", "") != "application/offset+octet-stream":
         raise Problem(415, "a PATCH body must be application/offset+octet-stream")
-    meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+    meta = _load(storage, upload_id, principal)
     with _exclusive(storage, upload_id):
-        meta = _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+        meta = _load(storage, upload_id, principal)
         return await _append(request, upload_id, meta, principal, settings, store, storage)
 
 
@@ -241,7 +242,7 @@ async def _append(
             path=final,
             filename=final.name,
             geometry=parse_geometry_field(meta["metadata"].get("geometry")),
-            owner=principal.name,
+            owner=meta["owner"],  # the upload's owner, also when an admin sent the last bytes
             sha256=None,
             size=length,
         )
@@ -257,7 +258,7 @@ def tus_delete(
     upload_id: str, request: Request, principal: Submitter, storage: StorageDep
 ) -> Response:
     _require_tus(request)
-    _load(storage, upload_id, "*" if principal.is_admin else principal.name)
+    _load(storage, upload_id, principal)
 
     def remove() -> None:  # the data first: the metadata is what makes the upload exist
         storage.upload_path(upload_id).unlink(missing_ok=True)

@@ -61,6 +61,49 @@ def test_auth_scopes_401_403(settings: Settings, tmp_path: Path) -> None:
         assert client.get("/healthz").status_code == 200  # probes stay open
 
 
+def test_uploads_stay_their_owners_whoever_finishes_them(
+    settings: Settings, tmp_path: Path
+) -> None:
+    """An admin finishing a user's tus upload made the dataset the admin's (the user then got
+    404); a key named "*" was taken for an admin on tus uploads."""
+    from service.main import create_app
+
+    starred = ApiKeySpec(name="*", sha256=hash_key("k-star"), scopes=["read", "submit"])
+    keyed = _keyed(settings)
+    keyed = keyed.model_copy(update={"api_keys": [*keyed.api_keys, starred]})
+    raw = write_dx(tmp_path / "a.h5").read_bytes()
+    user, admin = {"Authorization": "Bearer k-submit"}, {"Authorization": "Bearer k-admin"}
+    with TestClient(create_app(keyed)) as client:
+        created = client.post(
+            "/v1/uploads", headers=dict(TUS, **user, **{"Upload-Length": str(len(raw))})
+        )
+        url = created.headers["location"]
+        star = {"Authorization": "Bearer k-star", **TUS}
+        assert client.head(url, headers=star).status_code == 404  # not an admin
+        patch = dict(TUS, **{"Content-Type": "application/offset+octet-stream"})
+        first = client.patch(
+            url, content=raw[:100], headers=dict(patch, **user, **{"Upload-Offset": "0"})
+        )
+        assert first.status_code == 204
+        done = client.patch(
+            url, content=raw[100:], headers=dict(patch, **admin, **{"Upload-Offset": "100"})
+        )
+        dataset_id = done.headers["tomoseg-dataset-id"]
+        assert client.get(f"/v1/datasets/{dataset_id}", headers=user).status_code == 200
+
+
+def test_registration_never_reaches_into_the_data_folder(settings: Settings) -> None:
+    """A root that contains the data folder would let anyone register another owner's upload."""
+    from service.main import create_app
+
+    roots = settings.model_copy(update={"allowed_roots": [settings.data_dir.parent]})
+    with TestClient(create_app(roots)) as client:
+        (settings.data_dir / "datasets" / "ds_x").mkdir(parents=True)
+        stored = write_dx(settings.data_dir / "datasets" / "ds_x" / "secret.h5")
+        response = client.post("/v1/datasets", json={"path": str(stored)})
+        assert response.status_code == 403 and "data folder" in response.json()["detail"]
+
+
 def test_public_bind_without_keys_refuses_to_start(settings: Settings) -> None:
     from service.main import create_app
 

@@ -866,6 +866,8 @@ def test_an_empty_idempotency_key_is_400_not_a_key_everyone_shares(
     body = {"dataset_id": dataset["id"], "algorithm": "sleep", "params": {}}
     response = client.post("/v1/jobs", json=body, headers={"Idempotency-Key": ""})
     assert_problem(response, 400, "idempotency")
+    long_key_bad_body = client.post("/v1/jobs", json={}, headers={"Idempotency-Key": "k" * 201})
+    assert_problem(long_key_bad_body, 400)  # a malformed header is a bad request, body or not
 
 
 def test_405_allow_lists_every_method_of_the_path(client: TestClient) -> None:
