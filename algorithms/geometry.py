@@ -44,6 +44,23 @@ def _check_axis_on_detector(center_offset: float, columns: int) -> None:
         )
 
 
+def _check_detector_pitch(pitch_at_axis: float, volume: VolumeGrid) -> None:
+    """A detector pixel (at the rotation axis) must be narrower than the grid's in-plane width.
+
+    Each pixel is one ray: a wider pitch leaves at most one ray per angle through the grid, or
+    none (then every iterative method returns zeros), almost always a unit mix-up.
+    """
+    ny, nx = volume.shape[-2:]
+    vy, vx = volume.voxel_size[-2:]
+    width = max(ny * vy, nx * vx)
+    if pitch_at_axis > width:
+        raise ValueError(
+            f"the detector pixel pitch at the rotation axis ({pitch_at_axis:g}) is wider than "
+            f"the volume grid ({width:g}): the rays would sample the grid at most once per angle; "
+            "check that the detector spacing and voxel_size use the same unit"
+        )
+
+
 @dataclass(frozen=True, kw_only=True)
 class VolumeGrid:
     """Reconstruction grid: ``shape`` (ny, nx) or (nz, ny, nx), ``voxel_size`` per axis in the same order."""
@@ -131,6 +148,10 @@ class _Base:
     def num_angles(self) -> int:
         return len(self.angles)
 
+    def _column_pitch(self) -> float:
+        """Detector column spacing (world units, at the detector)."""
+        raise NotImplementedError
+
     def angles_array(self) -> np.ndarray:
         """Angles in radians as float64, shape (angles,)."""
         return np.asarray(self.angles, dtype=np.float64)
@@ -156,6 +177,7 @@ class _Divergent(_Base):
                 f"(in-plane half width {inner:g}); check that the distances and voxel_size use "
                 "the same unit"
             )
+        _check_detector_pitch(self._column_pitch() / self.magnification, self.volume)
 
     @property
     def magnification(self) -> float:
@@ -177,6 +199,11 @@ class _Flat2D(_Base):
         _positive("detector spacing", self.det_spacing)
         object.__setattr__(self, "det_spacing", float(self.det_spacing))
         _check_axis_on_detector(self.center_offset, self.det_count)
+        if not isinstance(self, _Divergent):  # divergent beams check it at the axis themselves
+            _check_detector_pitch(self.det_spacing, self.volume)
+
+    def _column_pitch(self) -> float:
+        return float(self.det_spacing)
 
     @property
     def sinogram_shape(self) -> tuple[int, int]:
@@ -238,6 +265,11 @@ class _Flat3D(_Base):
             _positive("detector spacing", s)
         object.__setattr__(self, "det_spacing", tuple(float(s) for s in self.det_spacing))
         _check_axis_on_detector(self.center_offset, self.det_cols)
+        if not isinstance(self, _Divergent):
+            _check_detector_pitch(self.det_spacing[1], self.volume)
+
+    def _column_pitch(self) -> float:
+        return float(self.det_spacing[1])
 
     @property
     def data_shape(self) -> tuple[int, int, int]:

@@ -300,5 +300,7 @@ def main(args: argparse.Namespace) -> int:
     progress.close()
     for note in (summary or {}).get("warnings") or []:  # a result to be wary of: say so
         print(f"tomoseg reconstruct: warning: {note}", file=sys.stderr)
-    print(json.dumps({"outdir": str(args.outdir), **(summary or {})}, default=str))
+    from algorithms.io.outputs import to_json_safe
+
+    print(json.dumps(to_json_safe({"outdir": str(args.outdir), **(summary or {})}), default=str))
     return EXIT_OK

@@ -320,10 +320,12 @@ def _with_dataset_warnings(summary: dict[str, Any], found: list[str]) -> dict[st
 def _json_safe(summary: Any) -> dict[str, Any] | None:
     import json
 
+    from algorithms.io.outputs import to_json_safe
+
     if summary is None:
         return None
-    try:
-        return json.loads(json.dumps(summary, default=float))
+    try:  # NaN and Inf become null: the API's JSON has no other spelling for them
+        return json.loads(json.dumps(to_json_safe(summary), default=float, allow_nan=False))
     except (TypeError, ValueError):
         return {"repr": repr(summary)[:2000]}
 

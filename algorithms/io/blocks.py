@@ -54,6 +54,15 @@ def first_non_finite(data: Any, frames: np.ndarray | None = None) -> list[int] |
     return None
 
 
+def max_abs(data: Any, frames: np.ndarray | None = None) -> float:
+    """The largest |value| of ``data`` (0 for empty data), read block by block."""
+    peak = 0.0
+    for _, _, block in iter_blocks(data, frames):
+        if block.size:  # max and min, not abs: no temporary, no overflow at an int's minimum
+            peak = max(peak, abs(float(block.max())), abs(float(block.min())))
+    return peak
+
+
 def read_all(data: Any, frames: np.ndarray | None = None) -> None:
     """Read every block once (integer data: a corrupt chunk or failed checksum raises here)."""
     for _ in iter_blocks(data, frames):

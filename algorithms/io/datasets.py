@@ -33,7 +33,7 @@ import numpy as np
 
 from algorithms.geometry import Cone3D, Geometry, Parallel3D, VolumeGrid
 from algorithms.geometry_schema import GeometrySpec, geometry_to_json, parse_geometry
-from algorithms.io.blocks import BLOCK_ELEMENTS, first_non_finite
+from algorithms.io.blocks import BLOCK_ELEMENTS, first_non_finite, max_abs
 
 PathLike = str | os.PathLike[str]
 DatasetKind = Literal["projections", "spectral"]
@@ -123,6 +123,21 @@ def _check_finite(arr: np.ndarray, name: str) -> None:
     if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
         raise DatasetError(f"{name} contains {bad} NaN or Inf values")
+
+
+# Line integrals are dimensionless (-ln of a transmission, rarely above 20): beyond this the data
+# are not line integrals or were scaled by mistake, and float32 sums of their squares overflow
+# inside the solvers (NaN volumes).
+MAX_LINE_INTEGRAL = 1e9
+
+
+def _check_magnitude(peak: float, name: str) -> None:
+    if peak > MAX_LINE_INTEGRAL:
+        raise DatasetError(
+            f"{name} holds values up to {peak:.3g}; line integrals (-ln of a transmission) "
+            f"beyond {MAX_LINE_INTEGRAL:.0e} cannot be reconstructed in float32: rescale the "
+            "data (raw counts need their flat and dark fields)"
+        )
 
 
 def _check_dtype(dtype: np.dtype, name: str) -> None:
@@ -1084,6 +1099,7 @@ def _load(
         pixel_notes = _transmission_note(data, src.data_name)
     warnings = [*_likely_mistakes(src, raw.dtype, preprocessed, source_of_geometry), *pixel_notes]
     _check_finite(data, src.data_name)
+    _check_magnitude(max_abs(data), src.data_name)
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
     offset_used: float | None = None
@@ -1157,6 +1173,9 @@ def inspect_dataset(
             picked = None if len(shape) == 4 else np.array([frame_no])
             if any(first_non_finite(f, picked) is not None for f in frames):
                 raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
+            if src.white is None:  # raw counts are turned into line integrals at load
+                peak = max(max_abs(f, picked) for f in frames)
+                _check_magnitude(peak, f"{src.data_name} (projection {k})")
         _inspect_fields(src)
         out_shape = list(shape)
         if spec.type in ("parallel2d", "fan2d"):

@@ -73,6 +73,10 @@ def _attr_value(key: str, value: Any) -> str:
     return json.dumps(to_json_safe(value))
 
 
+class NonFiniteResult(ArithmeticError):
+    """An algorithm produced NaN or Inf values: the result is not written."""
+
+
 def write_volume(
     path: PathLike,
     volume: Any,
@@ -93,6 +97,13 @@ def write_volume(
     vol = _as_numpy(volume, np.float32)
     if vol.ndim not in (2, 3):
         raise ValueError(f"a volume has 2 or 3 axes, got shape {vol.shape}")
+    finite = np.isfinite(vol)
+    if not finite.all():  # never hand out a NaN volume as a result
+        bad = int(vol.size - np.count_nonzero(finite))
+        raise NonFiniteResult(
+            f"the reconstruction has {bad} NaN or Inf voxels of {vol.size} (the arithmetic "
+            "overflowed or diverged); nothing was written"
+        )
     geo = dict(geometry_json or {})
     sizes = list(voxel_size) if voxel_size is not None else _voxel_size_from(geo, vol.ndim)
     final = Path(path)

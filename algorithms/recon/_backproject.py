@@ -7,7 +7,9 @@ s = (sin t, -cos t) the ray direction and e_u = (cos t, sin t) the detector axis
     column = ((x, y) . e_u / U) * col_scale + col_offset,  row = (z / U) * row_scale + row_offset
     out += weight(U) * q[theta, row, column],  weight = 1 / U^2 (fan/cone) or 1 (parallel)
 
-(q already carries the angular quadrature weights). Outside the detector q counts as zero.
+(q already carries the angular quadrature weights). Outside the detector q counts as zero; along
+the rows (unfiltered) the first and last row hold their value up to the detector's edge, half a
+pixel beyond their centres, as a row of pixels covers that band.
 """
 
 from __future__ import annotations
@@ -92,6 +94,10 @@ def _bp3d(
                     w = 1.0 / (big_u * big_u)
                 c = across * col_scale + col_offset
                 r = height * row_scale + row_offset
+                # an edge row covers half a pixel beyond its centre: clamp there, zero beyond
+                if r < -0.5 or r > n_rows - 0.5:
+                    continue
+                r = min(max(r, 0.0), n_rows - 1.0)
                 j = int(np.floor(c))
                 i = int(np.floor(r))
                 fc = c - j
@@ -172,6 +178,9 @@ def _backproject_torch(q: torch.Tensor, plan: BackprojectionPlan) -> torch.Tenso
         )
         cols = (across / big_u) * plan.col_scale + plan.col_offset
         rows = (zs / big_u[None]) * plan.row_scale + plan.row_offset if three_d else zs * 0
+        # as the CPU kernel: an edge row reaches half a pixel beyond its centre, then zeros
+        inside = (rows >= -0.5) & (rows <= n_rows - 0.5)
+        rows = torch.where(inside, rows.clamp(0.0, n_rows - 1.0), torch.full_like(rows, -3.0))
         gx = cols[None].expand_as(out) * (2.0 / max(n_cols - 1, 1)) - 1.0
         gy = (
             rows.expand_as(out) * (2.0 / max(n_rows - 1, 1)) - 1.0

@@ -379,7 +379,9 @@ def _fbp_divergent(
     # redundancy: 1/2 for a full turn, Parker for a short scan
     gamma = np.arctan(u_virtual / d_so)
     max_fan = float(np.max(np.abs(gamma)))
-    if scan_range >= 2.0 * math.pi * 0.99:
+    if np.ptp(angles) == 0:  # views at one angle share nothing (Parker's ramp would zero them)
+        redundancy = np.ones((1, n_cols))
+    elif scan_range >= 2.0 * math.pi * 0.99:
         # the conjugate of (beta, gamma) is (beta + pi - 2 gamma, -gamma): mirrored about the
         # axis on the virtual detector, as in parallel beam (1/2 each on a centred detector)
         across = offset_detector_weights(u_virtual, col_spacing / mag)
@@ -399,19 +401,28 @@ def _fbp_divergent(
 
 def _average_rows(q: torch.Tensor, footprint: float) -> torch.Tensor:
     """3D data (angles, rows, cols): average over ``footprint`` detector rows (a box, applied as
-    sinc(f * footprint) on the zero-padded row axis) when a voxel is taller than a row, for the
+    sinc(f * footprint) on the edge-padded row axis) when a voxel is taller than a row, for the
     same reason as the in-plane footprint of ``ramp_filter``."""
     if footprint <= 1.001:
         return q
     n_rows = q.shape[-2]
     n_pad = max(16, 1 << int(math.ceil(math.log2(2 * n_rows))))
     response = np.sinc(np.fft.rfftfreq(n_pad) * footprint)
+    # padded with the edge rows, not zeros (the filter is circular: the last row's copies follow
+    # it, the first row's precede row 0), so an object taller than the detector keeps its value
+    # in the edge slices
+    extra = n_pad - n_rows
+    after = extra // 2
+    index = np.concatenate(
+        [np.arange(n_rows), np.full(after, n_rows - 1), np.zeros(extra - after, dtype=np.int64)]
+    )
     if q.device.type == "cpu":
-        spectrum = scipy.fft.rfft(q.numpy(), n=n_pad, axis=-2)
+        padded = q.numpy()[..., index, :]
+        spectrum = scipy.fft.rfft(padded, axis=-2)
         out = scipy.fft.irfft(spectrum * response[:, None], n=n_pad, axis=-2)[..., :n_rows, :]
         return torch.from_numpy(np.ascontiguousarray(out, dtype=np.float32))
     resp = torch.as_tensor(response, dtype=torch.float32, device=q.device)[:, None]
-    spectrum_t = torch.fft.rfft(q, n=n_pad, dim=-2)
+    spectrum_t = torch.fft.rfft(q[..., torch.as_tensor(index, device=q.device), :], dim=-2)
     return torch.fft.irfft(spectrum_t * resp, n=n_pad, dim=-2)[..., :n_rows, :]
 
 

@@ -101,7 +101,9 @@ def tv(
         raise ValueError(f"data shape {tuple(data.shape)} != operator range {op.range_shape}")
     grad = gradient_for(tuple(op.domain_shape), device=op.device)
     a_norm, d_norm = op.norm(), grad.norm()
-    c = a_norm / d_norm if a_norm > 0 else 1.0
+    if not a_norm > 0:
+        raise ValueError("the projector is zero: no ray of the geometry crosses the volume grid")
+    c = a_norm / d_norm
     K = BlockOperator([op, _Scaled(grad, c)])  # noqa: N806
     f = BlockFunction([L2Data(data), L21Norm(weight=lam / c)])
     g: ConvexFunction = NonNegative() if nonneg else ZeroFunction()

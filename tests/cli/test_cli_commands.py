@@ -171,6 +171,18 @@ def test_failure_exits_1(dataset: Path, tmp_path: Path, capsys, monkeypatch) -> 
     assert code == 1 and "disk on fire" in err and "Traceback" not in err
 
 
+def test_summary_on_stdout_is_strict_json(
+    dataset: Path, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    monkeypatch.setattr(
+        "workers.catalog.load_pipeline",
+        lambda entry: lambda ctx, params: {"final_relative_residual": float("nan")},
+    )
+    code, out, _ = _run(["reconstruct", str(dataset), "-a", "cgls", "-o", str(tmp_path)], capsys)
+    assert code == 0
+    assert json.loads(out, parse_constant=pytest.fail)["final_relative_residual"] is None
+
+
 def test_help_explains_options_with_examples(capsys) -> None:
     for cmd in ("simulate", "reconstruct"):
         with pytest.raises(SystemExit) as exc:

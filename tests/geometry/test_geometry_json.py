@@ -235,6 +235,36 @@ def test_impossible_geometry_json_is_a_validation_error(
     )
 
 
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"detector": {"count": 40, "spacing": 1000}},  # a pitch in µm, voxels in mm
+        {"volume": {"shape": [32, 32], "voxel_size": [0.001, 0.001]}},  # voxels in m
+        {
+            "type": "fan2d",
+            "source_origin": 64,
+            "origin_detector": 32,
+            "detector": {"count": 40, "spacing": 100},  # 66.7 at the axis
+        },
+    ],
+)
+def test_a_detector_pixel_wider_than_the_grid_is_refused(change: dict[str, object]) -> None:
+    """No ray (or one per angle) would cross the grid: every iterative method returned zeros."""
+    spec = {
+        "type": "parallel2d",
+        "angles_deg": [0.0, 90.0],
+        "detector": {"count": 40, "spacing": 1.0},
+        "volume": {"shape": [32, 32], "voxel_size": [1, 1]},
+    } | change
+    with pytest.raises(ValidationError, match="wider than the volume grid"):
+        parse_geometry(spec)
+    grid = VolumeGrid(shape=(8, 32, 32), voxel_size=(1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="wider than the volume grid"):
+        Parallel3D(angles=(0.0,), det_rows=8, det_cols=4, det_spacing=(1.0, 40.0), volume=grid)
+    # a coarse detector that still crosses the grid a few times per angle is allowed
+    Parallel3D(angles=(0.0,), det_rows=8, det_cols=4, det_spacing=(1.0, 8.0), volume=grid)
+
+
 def test_a_bad_3d_detector_names_its_own_field() -> None:
     """The detector model is chosen by its keys, so errors do not list the 2D model's fields."""
     spec = {"type": "parallel3d", "angles_deg": [0.0, 1.0]}

@@ -183,6 +183,25 @@ def test_error_nan_inf(tmp_path: Path, rng: np.random.Generator) -> None:
         inspect_dataset(tmp_path / "a.h5")
 
 
+def test_error_data_too_large_to_be_line_integrals(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    # finite float32, but sums of squares overflow inside the solvers (NaN volumes, exit 0)
+    write_data_exchange(tmp_path / "a.h5", _sino(rng) * np.float32(1e18), THETA)
+    for check in (load_dataset, inspect_dataset):
+        with pytest.raises(DatasetError, match="rescale"):
+            check(tmp_path / "a.h5")
+    one = _sino(rng)
+    one[3] = 3e38  # not a projection inspect samples: load (every job, the CLI) still refuses
+    write_data_exchange(tmp_path / "b.h5", one, THETA)
+    inspect_dataset(tmp_path / "b.h5")
+    with pytest.raises(DatasetError, match="up to 3e\\+38"):
+        load_dataset(tmp_path / "b.h5")
+    counts = (_sino(rng) * 60000).astype(np.uint16)  # raw counts without flats stay allowed
+    write_data_exchange(tmp_path / "c.h5", counts, THETA)
+    assert load_dataset(tmp_path / "c.h5").data.max() > 1000
+
+
 def test_error_empty_angle_list(tmp_path: Path) -> None:
     write_data_exchange(tmp_path / "e.h5", np.zeros((0, 1, 8), np.float32), [])
     with pytest.raises(DatasetError, match="empty angle list"):

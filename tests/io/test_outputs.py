@@ -12,6 +12,7 @@ import pytest
 
 from algorithms.io.gltf import MeshPart, metres_per_unit, write_mesh_glb
 from algorithms.io.outputs import (
+    NonFiniteResult,
     read_volume,
     write_convergence,
     write_json,
@@ -50,6 +51,14 @@ def test_write_volume_layout_and_attributes(tmp_path: Path) -> None:
     np.testing.assert_array_equal(back, vol.astype(np.float32))
     assert attrs["algorithm"] == "fbp" and attrs["center_offset_used"] == 0.25
     assert not list(tmp_path.glob(".*part"))  # no temporary left behind
+
+
+def test_a_volume_with_nan_or_inf_is_not_written(tmp_path: Path) -> None:
+    vol = np.ones((8, 8), dtype=np.float32)
+    vol[2, 3], vol[5, 5] = np.nan, np.inf
+    with pytest.raises(NonFiniteResult, match="2 NaN or Inf voxels of 64"):
+        write_volume(tmp_path / "volume.h5", vol, GEO, "cgls", "1", {})
+    assert not list(tmp_path.iterdir())
 
 
 def test_failed_write_leaves_previous_file(tmp_path: Path) -> None:

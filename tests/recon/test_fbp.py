@@ -252,6 +252,41 @@ def test_fbp_of_views_all_at_one_angle_is_not_zero() -> None:
     assert float(np.abs(fbp(geometry, data.astype(np.float32)).numpy()).max()) > 0
 
 
+@pytest.mark.parametrize("count", [1, 4])
+def test_fbp_fan_views_at_one_angle_are_not_zero(count: int) -> None:
+    grid = VolumeGrid(shape=(32, 32), voxel_size=(1.0, 1.0))
+    geometry = Fan2D(
+        angles=(0.7,) * count, det_count=64, volume=grid, source_origin=64.0, origin_detector=32.0
+    )
+    data = line_integrals([Ellipse((0.0, 0.0), (8.0, 8.0))], *ray_bundle(geometry))
+    assert float(np.abs(fbp(geometry, data.astype(np.float32)).numpy()).max()) > 0
+
+
+@pytest.mark.parametrize(
+    ("rows", "row_spacing", "slices", "slice_size"), [(8, 1.0, 16, 0.5), (16, 0.5, 8, 1.0)]
+)
+def test_fbp_parallel3d_edge_slices_of_a_long_object_keep_their_value(
+    rows: int, row_spacing: float, slices: int, slice_size: float
+) -> None:
+    # a cylinder longer than the detector: every row sees the same disk; the edge slices' centres
+    # lie inside the outermost rows' pixels, so they must come out as bright as the middle ones
+    grid = VolumeGrid(shape=(slices, 32, 32), voxel_size=(slice_size, 1.0, 1.0))
+    geometry = Parallel3D(
+        angles=_angles(60, np.pi),
+        volume=grid,
+        det_rows=rows,
+        det_cols=48,
+        det_spacing=(row_spacing, 1.0),
+    )
+    flat = Parallel2D(angles=geometry.angles, volume=GRID2, det_count=48)
+    sino = line_integrals([Ellipse((0.0, 0.0), (10.0, 10.0))], *ray_bundle(flat))
+    data = np.repeat(sino[:, None, :], rows, axis=1).astype(np.float32)
+    image = fbp(geometry, data).numpy()
+    yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
+    per_slice = image[:, np.hypot(xx, yy) < 7].mean(axis=1)
+    assert np.all(np.abs(per_slice - 1.0) < 0.03), per_slice
+
+
 OFF_AXIS_DISKS = [
     (0.0, 0.0, 5.0, 1.0),
     (15.0, -5.0, 5.0, 0.5),

@@ -358,6 +358,14 @@ def test_slab_assembly_stacks_volumes(settings: Settings) -> None:
     assert not (storage.job_dir("job_p") / ".slabs").exists()
 
 
+def test_a_job_summary_keeps_no_nan_for_the_api() -> None:
+    """A NaN in a pipeline's summary would make every later GET of the job a 500."""
+    from workers.tasks import _json_safe
+
+    summary = _json_safe({"final_relative_residual": float("nan"), "x": [float("inf"), 1.5]})
+    assert summary == {"final_relative_residual": None, "x": [None, 1.5]}
+
+
 def test_reference_ids_resolve_to_artifacts(
     client: TestClient, dataset: dict[str, Any], settings: Settings
 ) -> None:
