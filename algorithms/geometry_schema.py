@@ -7,7 +7,6 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
-    BaseModel,
     ConfigDict,
     Discriminator,
     Field,
@@ -19,13 +18,14 @@ from pydantic import (
 
 from algorithms.geometry import Cone3D, Fan2D, Geometry, Parallel2D, Parallel3D, VolumeGrid
 from algorithms.io.gltf import metres_per_unit  # numpy only; trimesh is imported when writing
+from algorithms.json_kinds import NoKindCoercion
 
 MAX_ANGLES = 100_000
 MAX_ANGLE_DEG = 1e6  # a few thousand turns: larger values are a unit or typing mistake
 MAX_DET = 65_536
 
 
-class AngleRange(BaseModel):
+class AngleRange(NoKindCoercion):
     """Evenly spaced angles in degrees, like numpy.linspace."""
 
     model_config = ConfigDict(extra="forbid")
@@ -40,13 +40,13 @@ class AngleRange(BaseModel):
         ]
 
 
-class Detector2D(BaseModel):
+class Detector2D(NoKindCoercion):
     model_config = ConfigDict(extra="forbid")
     count: Annotated[int, Field(ge=1, le=MAX_DET)]
     spacing: PositiveFloat = 1.0
 
 
-class Detector3D(BaseModel):
+class Detector3D(NoKindCoercion):
     model_config = ConfigDict(extra="forbid")
     rows: Annotated[int, Field(ge=1, le=MAX_DET)]
     cols: Annotated[int, Field(ge=1, le=MAX_DET)]
@@ -58,7 +58,7 @@ class Detector3D(BaseModel):
         return (float(self.spacing), float(self.spacing))
 
 
-class VolumeSpec(BaseModel):
+class VolumeSpec(NoKindCoercion):
     model_config = ConfigDict(extra="forbid")
     shape: list[Annotated[int, Field(ge=1, le=MAX_DET)]] = Field(min_length=2, max_length=3)
     voxel_size: list[PositiveFloat] | PositiveFloat = 1.0
@@ -94,7 +94,7 @@ def _detector_kind(value: Any) -> str:
     return "2d"
 
 
-class GeometrySpec(BaseModel):
+class GeometrySpec(NoKindCoercion):
     """Geometry JSON version 1 (contract §1). ``to_geometry()`` gives the frozen domain object."""
 
     model_config = ConfigDict(extra="forbid")

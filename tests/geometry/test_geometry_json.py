@@ -265,6 +265,30 @@ def test_a_detector_pixel_wider_than_the_grid_is_refused(change: dict[str, objec
     Parallel3D(angles=(0.0,), det_rows=8, det_cols=4, det_spacing=(1.0, 8.0), volume=grid)
 
 
+@pytest.mark.parametrize(
+    ("change", "field"),
+    [
+        ({"detector": {"count": True}}, "detector.2d.count"),
+        ({"volume": {"shape": [8, 8], "voxel_size": "1"}}, "volume.voxel_size"),
+        ({"angles_deg": [0, "90"]}, "angles_deg"),
+        ({"center_offset": False}, "center_offset"),
+    ],
+)
+def test_a_bool_or_string_where_a_number_belongs_is_refused(
+    change: dict[str, object], field: str
+) -> None:
+    """pydantic's lax mode read ``true`` as a count of 1 (then a confusing shape error)."""
+    spec = {"type": "parallel2d", "angles_deg": [0.0, 90.0], "detector": {"count": 16}} | change
+    with pytest.raises(ValidationError, match="a number is expected") as err:
+        parse_geometry(spec)
+    assert field in str(err.value)
+    parse_geometry(
+        {**spec, **{"center_offset": "auto"}}
+        if field == "center_offset"
+        else {"type": "parallel2d", "angles_deg": [0.0, 90.0], "detector": {"count": 16}}
+    )
+
+
 def test_a_bad_3d_detector_names_its_own_field() -> None:
     """The detector model is chosen by its keys, so errors do not list the 2D model's fields."""
     spec = {"type": "parallel3d", "angles_deg": [0.0, 1.0]}

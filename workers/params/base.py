@@ -2,19 +2,19 @@
 
 from __future__ import annotations
 
-import types
-import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, ValidationInfo, field_validator, model_validator
+from pydantic import ConfigDict, model_validator
+
+from algorithms.json_kinds import NoKindCoercion
 
 InputKind = Literal["projections", "spectral"]
 Queue = Literal["cpu", "gpu"]
 ALL_GEOMETRIES = ("parallel2d", "fan2d", "parallel3d", "cone3d")
 
 
-class StrictParams(BaseModel):
+class StrictParams(NoKindCoercion):
     """A parameter object (top level or nested): unknown fields, NaN/Inf and values of another
     JSON kind than declared are rejected (the API answers 422 naming them)."""
 
@@ -33,67 +33,11 @@ class StrictParams(BaseModel):
                     )
         return data
 
-    @field_validator("*", mode="before")
-    @classmethod
-    def _no_coercion_between_kinds(cls, value: Any, info: ValidationInfo) -> Any:
-        """pydantic's lax mode reads ``true`` as 1, ``"5"`` as 5 and ``"yes"`` as true; a client
-        meant none of them (list items included)."""
-        if value is None or info.field_name is None:
-            return value
-        annotation = cls.model_fields[info.field_name].annotation
-        items = _list_item_annotation(annotation)
-        if isinstance(value, list) and items is not None:
-            for item in value:
-                _check_kind(item, _leaf_types(items))
-        else:
-            _check_kind(value, _leaf_types(annotation))
-        return value
-
 
 class AlgorithmParams(StrictParams):
     """Parameters of one algorithm: unknown fields are rejected (the API answers 422 naming them)."""
 
     device: Literal["cpu", "cuda"] = "cpu"
-
-
-def _check_kind(value: Any, allowed: set[Any]) -> None:
-    """Refuse a value of another JSON kind than the annotation's (bool, number, string)."""
-    if value is None or object in allowed:
-        return
-    kinds = allowed - {type(None)}
-    if isinstance(value, bool) and bool not in kinds:
-        raise ValueError(f"a number is expected, not {str(value).lower()}")
-    if isinstance(value, str) and kinds <= {int, float}:
-        raise ValueError(f"a number is expected, not the string {value!r}")
-    if kinds == {bool} and not isinstance(value, bool):
-        raise ValueError(f"true or false is expected, not {value!r}")
-
-
-def _list_item_annotation(annotation: Any) -> Any | None:
-    """The item type of a ``list[...]`` annotation (through Optional and Annotated), or None."""
-    origin = typing.get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        found = [_list_item_annotation(a) for a in typing.get_args(annotation)]
-        return next((f for f in found if f is not None), None)
-    if origin is typing.Annotated:
-        return _list_item_annotation(typing.get_args(annotation)[0])
-    if origin in (list, tuple) and typing.get_args(annotation):
-        return typing.get_args(annotation)[0]
-    return None
-
-
-def _leaf_types(annotation: Any) -> set[Any]:
-    """The plain types an annotation admits (unions and Literal values flattened); object = any."""
-    origin = typing.get_origin(annotation)
-    if origin in (typing.Union, types.UnionType):
-        return set().union(*(_leaf_types(a) for a in typing.get_args(annotation)))
-    if origin is Literal:
-        return {type(v) for v in typing.get_args(annotation)}
-    if origin is typing.Annotated:
-        return _leaf_types(typing.get_args(annotation)[0])
-    if isinstance(annotation, type) and annotation in (int, float, bool, str, type(None)):
-        return {annotation}
-    return {object}  # containers, models, enums: pydantic's own checks apply
 
 
 @dataclass(frozen=True)
