@@ -2,6 +2,7 @@
 
 import json
 
+import h5py
 import numpy as np
 import pytest
 
@@ -96,6 +97,39 @@ def test_spectral_job_classifies_and_alarms_on_peroxide(calibration_file, tmp_pa
     again = run(JobContext(dataset_path=data, outdir=tmp_path / "again"), params)
     doc2 = json.loads((tmp_path / "again" / "classification.json").read_text())
     assert doc2["regions"] == doc["regions"] and again["decision"] == result["decision"]
+
+
+def test_a_calibration_made_with_other_settings_aborts(calibration_file, tmp_path):
+    """Its bias correction holds only for its regulariser, lambda and pixel size (a QA helper's
+    1 mm calibration on a 0.5 mm bag read water as a threat and missed nitromethane)."""
+    cal_path, _ = calibration_file
+    assert json.loads(cal_path.read_text())["meta"]["voxel_size_mm"] == [1.0, 1.0]
+    data = _write(tmp_path / "bag.h5", _phantom(BAG))
+    with h5py.File(data) as f:
+        geometry = json.loads(f["tomoseg/geometry"][()])
+    finer = {
+        **geometry,
+        "volume": {**geometry["volume"], "voxel_size": [0.05, 0.05]},
+        "units": "cm",
+    }
+    cases = [
+        ({"lambda": 3.0}, None, "lambda 2, this scan uses 3"),
+        ({"lambda": 2.0, "regularizer": "tnv"}, None, "regularizer 'linf_vtv'"),
+        ({"lambda": 2.0}, finer, "1 x 1 mm pixels, this scan 0.5 x 0.5 mm"),
+    ]
+    for k, (change, geo, reason) in enumerate(cases):
+        params = SpectralParams(calibration=str(cal_path), iterations=10, **change)
+        out = tmp_path / f"out{k}"
+        result = run(JobContext(dataset_path=data, outdir=out, geometry=geo), params)
+        doc = json.loads((out / "classification.json").read_text())
+        assert doc["decision"] == "abort" and reason in doc["reason"], doc["reason"]
+        assert result["decision"] == "abort" and doc["regions"] == []
+    # the same pixel size written in another unit is the same calibration
+    same = {**geometry, "volume": {**geometry["volume"], "voxel_size": [0.1, 0.1]}, "units": "cm"}
+    params = SpectralParams(calibration=str(cal_path), iterations=10, **{"lambda": 2.0})
+    run(JobContext(dataset_path=data, outdir=tmp_path / "same", geometry=same), params)
+    doc = json.loads((tmp_path / "same" / "classification.json").read_text())
+    assert "pixel" not in doc["reason"]
 
 
 def test_malformed_calibration_file_is_rejected(tmp_path):

@@ -10,7 +10,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validat
 from workers.params.base import AlgorithmEntry, AlgorithmParams, StrictParams
 
 PIPELINE = "workers.pipelines.spectral:run"
-VERSION = "1.1.0"  # 1.1.0: calibration warnings, regions flag an extrapolated Zeff
+VERSION = "1.2.0"  # 1.1.0: calibration warnings, regions flag an extrapolated Zeff; 1.2.0: abort
+# when the scan's regularizer, lambda or pixel size differ from the calibration's
 Regularizer = Literal["linf_vtv", "tnv", "tv", "sirt"]
 LacEstimator = Literal["refit", "mean"]
 Engine = Literal["auto", "fused", "generic"]

@@ -188,6 +188,7 @@ def run_calibrate(ctx: JobContext, params: SpectralCalibrateParams) -> dict[str,
         "algorithm_version": VERSION,
         "regularizer": params.regularizer,
         "lambda": params.lambda_value(),
+        "voxel_size_mm": voxel_size_mm(geometry),
         "projections": int(sinograms.shape[1]),
         "dataset": ctx.dataset_path.name,
     }
@@ -240,6 +241,43 @@ def load_calibration(ctx: JobContext, reference: str) -> tuple[Calibration, str]
     return calibration, str(doc.get("id") or calibration.id)
 
 
+def voxel_size_mm(geometry: Any) -> list[float]:
+    """In-plane voxel size [vy, vx] in millimetres (pixel-like units count as mm)."""
+    mm_per_unit = 10.0 / per_cm_factor(geometry.units)
+    return [float(v) * mm_per_unit for v in geometry.volume.voxel_size[-2:]]
+
+
+def settings_mismatch(meta: dict[str, Any], params: SpectralParams, geometry: Any) -> str | None:
+    """Why a calibration does not apply to this reconstruction, or None.
+
+    A calibration absorbs the reconstruction's bias (regularised LACs come out a few per cent
+    low, by an amount that depends on the regulariser, λ and the voxel size: 5-7 % at 36 keV
+    for the same pixel image at 0.5 mm instead of 1 mm), so it holds only for the settings it
+    was made with; applied to others it misclassified water as a threat and missed one.
+    Calibrations that do not record a setting are not checked on it.
+    """
+    if "regularizer" in meta and meta["regularizer"] != params.regularizer:
+        return (
+            f"the calibration was made with regularizer {meta['regularizer']!r}, this scan uses "
+            f"{params.regularizer!r}; calibrate with the settings you screen with"
+        )
+    lam = meta.get("lambda")
+    if isinstance(lam, int | float) and not np.isclose(lam, params.lambda_value(), rtol=1e-6):
+        return (
+            f"the calibration was made with lambda {lam:g}, this scan uses "
+            f"{params.lambda_value():g}; calibrate with the settings you screen with"
+        )
+    made = meta.get("voxel_size_mm")
+    here = voxel_size_mm(geometry)
+    if isinstance(made, list) and len(made) == 2 and not np.allclose(made, here, rtol=0.01):
+        return (
+            f"the calibration scan had {made[0]:g} x {made[1]:g} mm pixels, this scan "
+            f"{here[0]:g} x {here[1]:g} mm; the reconstruction's bias depends on the pixel "
+            "size: calibrate at the pixel size you screen with"
+        )
+    return None
+
+
 def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
     """Reconstruct, segment, estimate (rho_e, Zeff) per region, match and decide."""
     start = time.perf_counter()
@@ -254,11 +292,16 @@ def run_classify(ctx: JobContext, params: SpectralParams) -> dict[str, Any]:
     energies = np.asarray(dataset.energies_kev, dtype=np.float64)
     ctx.progress(stage="load", fraction=_LOAD)
     images, records, recon_s = _reconstruct(ctx, params, sinograms, geometry)
-    if energies.shape != calibration.energy_kev.shape or not np.allclose(
-        energies, calibration.energy_kev, atol=0.05
+    mismatch = settings_mismatch(calibration.meta, params, geometry)
+    if (
+        mismatch is not None
+        or energies.shape != calibration.energy_kev.shape
+        or not np.allclose(energies, calibration.energy_kev, atol=0.05)
     ):
         regions: list[dict[str, Any]] = []
-        if energies.shape != calibration.energy_kev.shape:
+        if mismatch is not None:
+            reason = mismatch
+        elif energies.shape != calibration.energy_kev.shape:
             reason = (
                 f"the data's {energies.size} energy bins differ from the calibration's "
                 f"{calibration.energy_kev.size}"
