@@ -96,19 +96,19 @@ def kmeans_1d(
     weights = np.ones_like(values) if weights is None else weights
     lo, hi = np.percentile(values, [0.5, 99.5])
     if fixed_zero:
-        fg = values[values > 0.2 * hi]
-        lo_fg = float(np.percentile(fg, 1)) if len(fg) else 0.5 * hi
-        starts = [
-            np.concatenate([[0.0], np.linspace(lo_fg, hi, clusters - 1)]),
-            np.concatenate(
-                [
-                    [0.0],
-                    np.quantile(
-                        fg if len(fg) else values, (np.arange(clusters - 1) + 0.5) / (clusters - 1)
-                    ),
-                ]
-            ),
-        ]
+        starts = []
+        # foreground above 20 % of the peak, and above 2 %: a body 20x fainter than a small
+        # dense insert lies below the first, and every start then put both centres on the insert
+        for floor in (0.2, 0.02):
+            fg = values[values > floor * hi]
+            lo_fg = float(np.percentile(fg, 1)) if len(fg) else 0.5 * hi
+            quantiles = (np.arange(clusters - 1) + 0.5) / (clusters - 1)
+            starts += [
+                np.concatenate([[0.0], np.linspace(lo_fg, hi, clusters - 1)]),
+                np.concatenate([[0.0], np.quantile(fg if len(fg) else values, quantiles)]),
+            ]
+        if hi > 0:  # contrasts spread over decades
+            starts.append(np.concatenate([[0.0], np.geomspace(0.01 * hi, hi, clusters - 1)]))
     else:
         starts = [
             np.quantile(values, (np.arange(clusters) + 0.5) / clusters),

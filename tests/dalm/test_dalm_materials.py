@@ -84,6 +84,22 @@ def test_fan_beam_and_world_units():
     assert min(dice(labels, sim.labels, k) for k in (1, 2)) > 0.95
 
 
+@pytest.mark.parametrize("body", [0.05, 0.01])
+def test_kmeans_finds_a_faint_body_beside_a_small_dense_insert(body: float) -> None:
+    """20:1 and 100:1: a body below 20 % of the peak was lost (both centres on the insert)."""
+    from algorithms.dalm.init import pixel_clusters
+
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[:96, :96]
+    image = np.zeros((96, 96))
+    image[np.hypot(yy - 48, xx - 48) < 28] = body  # 26 % of the image
+    image[np.hypot(yy - 40, xx - 55) < 7] = 1.0  # 2 %: the 99.5th percentile is the insert
+    image += rng.normal(0.0, 0.02 * body, image.shape)
+    labels, centres = pixel_clusters(image, 3)
+    np.testing.assert_allclose(centres, [0.0, body, 1.0], rtol=0.02, atol=1e-3)
+    assert np.bincount(labels.ravel(), minlength=3)[1] > 2000
+
+
 def test_pixel_clusters_drop_partial_volume_halos():
     """A blurred dense disk in a light body: the edge halo between 0 and the body, and between the
     body and the disk, must not take a material's place."""
