@@ -8,7 +8,7 @@ from pydantic import ConfigDict, Field
 
 from workers.params.base import AlgorithmEntry, AlgorithmParams
 
-VERSION = "1.2.0"
+VERSION = "1.3.0"  # 1.3.0: k-means starts that keep a faint body beside a dense insert
 
 
 class DALMParams(AlgorithmParams):
