@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from algorithms.geometry import Parallel3D
+from algorithms.geometry import Cone3D, Parallel3D
 
 # Below this range of view directions the in-plane spread across the beam is poorly determined.
 MIN_RANGE_DEG = 90.0
@@ -87,3 +87,27 @@ def rotation_to(axis: np.ndarray) -> np.ndarray:
         return np.eye(3) if cos > 0 else np.diag([1.0, -1.0, -1.0])
     k = np.array([[0, -cross[2], cross[1]], [cross[2], 0, -cross[0]], [-cross[1], cross[0], 0]])
     return np.eye(3) + k + k @ k / (1.0 + cos)
+
+
+def silhouette_radius(
+    data: np.ndarray, geometry: Parallel3D | Cone3D, scale: float, level: float = 0.05
+) -> float | None:
+    """Radius (in units of ``scale``) of the ball whose projections span as far as the object's.
+
+    Per view, the detector columns and rows where the projection exceeds ``level`` of that
+    view's maximum; half their extent (at the rotation axis), the median over views, the larger
+    of the column and row values. None for empty data.
+    """
+    row_sp, col_sp = geometry.det_spacing
+    mag = geometry.magnification if isinstance(geometry, Cone3D) else 1.0
+    halves_u, halves_v = [], []
+    for view in np.asarray(data, dtype=np.float64):
+        peak = float(view.max())
+        if not peak > 0:
+            continue
+        rows, cols = np.nonzero(view > level * peak)
+        halves_u.append(0.5 * (cols.max() - cols.min() + 1) * col_sp / mag)
+        halves_v.append(0.5 * (rows.max() - rows.min() + 1) * row_sp / mag)
+    if not halves_u:
+        return None
+    return float(max(np.median(halves_u), np.median(halves_v)) / scale)

@@ -183,6 +183,19 @@ def test_summary_on_stdout_is_strict_json(
     assert json.loads(out, parse_constant=pytest.fail)["final_relative_residual"] is None
 
 
+def test_shape3d_on_empty_projections_exits_2(tmp_path: Path, capsys) -> None:
+    """All-zero data fitted an inverted mesh with a 1e32 residual and exit 0."""
+    from algorithms.io.exchange import write_data_exchange
+
+    theta = np.linspace(0.0, 180.0, 6, endpoint=False)
+    path = tmp_path / "empty.h5"
+    write_data_exchange(path, np.zeros((6, 8, 8), dtype=np.float32), theta)
+    code, _, err = _run(
+        ["reconstruct", str(path), "-a", "shape3d", "-o", str(tmp_path / "o")], capsys
+    )
+    assert code == 2 and "no object to fit" in err and len(err.strip().splitlines()) == 1
+
+
 def test_help_explains_options_with_examples(capsys) -> None:
     for cmd in ("simulate", "reconstruct"):
         with pytest.raises(SystemExit) as exc:

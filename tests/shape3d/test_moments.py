@@ -7,7 +7,12 @@ import pytest
 import trimesh
 
 from algorithms.shape3d.mesh import template
-from algorithms.shape3d.moments import angular_range_deg, projection_moments, rotation_to
+from algorithms.shape3d.moments import (
+    angular_range_deg,
+    projection_moments,
+    rotation_to,
+    silhouette_radius,
+)
 from algorithms.shape3d.phantoms import normalised_parallel3d, ring_b
 from algorithms.shape3d.raycast import raycast_mesh
 from algorithms.shape3d.reconstruct import _aligned_template
@@ -73,3 +78,17 @@ def test_torus_template_is_turned_into_the_ring_plane(offset_ring) -> None:  # n
     template_axis = np.linalg.eigh(exact_covariance(aligned))[1][:, 0]
     assert abs(template_axis @ normal) > 0.99
     np.testing.assert_allclose(aligned.center_mass, mesh.center_mass, atol=0.01)
+
+
+def test_silhouette_radius_of_an_offset_ball() -> None:
+    """The size hint of a failed fit: a ball of radius 0.55 shifted off the axis reads 0.55."""
+    from algorithms.geometry_schema import geometry_to_json
+    from algorithms.shape3d.mesh import icosphere
+    from algorithms.shape3d.reconstruct import normalisation_scale
+
+    geo = normalised_parallel3d(48, np.linspace(0, 180, 12, endpoint=False))
+    v, f = icosphere(0.55)
+    data = raycast_mesh(v + np.array([0.1, 0.0, -0.05]), f, 1.0, geo, supersample=2)
+    radius = silhouette_radius(data, geo, normalisation_scale(geo))
+    assert radius is not None and abs(radius - 0.55) < 0.05, (radius, geometry_to_json(geo))
+    assert silhouette_radius(np.zeros_like(data), geo, 1.0) is None

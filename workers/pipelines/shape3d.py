@@ -8,12 +8,18 @@ from typing import Any
 import numpy as np
 
 from algorithms.geometry import Cone3D, Parallel3D
-from algorithms.io.datasets import load_dataset
+from algorithms.io.datasets import DatasetError, load_dataset
 from algorithms.io.gltf import MeshPart as GltfPart
 from algorithms.io.gltf import write_mesh_glb
 from algorithms.io.outputs import write_convergence, write_json, write_segmentation
+from algorithms.shape3d.moments import silhouette_radius
 from algorithms.shape3d.raycast import voxelize
-from algorithms.shape3d.reconstruct import ShapeOptions, ShapeResult, reconstruct_shape
+from algorithms.shape3d.reconstruct import (
+    ShapeOptions,
+    ShapeResult,
+    normalisation_scale,
+    reconstruct_shape,
+)
 from workers.params.shape3d import VERSION, Shape3DParams
 from workers.pipelines.context import JobContext
 
@@ -75,6 +81,11 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
             f"in a {ds.geometry.type} geometry"
         )
     geometry = ds.geometry
+    if not float(np.max(ds.data, initial=0.0)) > 0:
+        raise DatasetError(
+            "the projections hold no attenuation (no value above 0): there is no object to fit "
+            "a surface to"
+        )
     ctx.progress(stage="load", fraction=_LOAD, message=f"data {list(ds.data.shape)}")
     result = reconstruct_shape(
         np.asarray(ds.data, dtype=np.float32),
@@ -115,7 +126,16 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
         "center_offset_method": ds.meta.get("center_offset_method"),
         "events": result.events,
     }
-    summary["warnings"] = list(ds.meta.get("warnings", [])) + _warnings(summary)
+    notes = _warnings(summary)
+    if notes:  # a failed fit: say whether the template's size was far from the object's
+        span = silhouette_radius(ds.data, geometry, normalisation_scale(geometry))
+        if span is not None and abs(span - params.radius) > 0.2 * params.radius:
+            notes.append(
+                f"the template (radius {params.radius:g} of half the field of view) was far "
+                f"from the object's size: its projections span a radius of about {span:.2f}; "
+                f"try radius={min(span, 0.95):.2f}"
+            )
+    summary["warnings"] = list(ds.meta.get("warnings", [])) + notes
     if params.voxelize:
         labels = label_volume(result, geometry)
         mu = np.zeros(int(labels.max(initial=0)) + 1 if labels.size else 1, dtype=np.float32)
