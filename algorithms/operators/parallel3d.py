@@ -16,7 +16,8 @@ def row_interpolation(geometry: Parallel3D) -> np.ndarray | None:
     """(rows, nz) weights taking volume slices to detector rows, or None when rows == slices.
 
     Rays are horizontal, so detector row r sees the volume at height v_r: linear interpolation
-    between the two nearest slice centres (zero outside the volume). A row taller than a slice
+    between the two nearest slice centres, the edge slice's value up to the volume's face, zero
+    beyond it. A row taller than a slice
     averages several heights across its pitch (``_subpixels``), so that no slice is skipped.
     """
     nz = geometry.volume.shape[0]
@@ -28,6 +29,11 @@ def row_interpolation(geometry: Parallel3D) -> np.ndarray | None:
     for offset in offsets:
         v = geometry.det_row_centers() + offset * geometry.det_spacing[0]
         pos = v / vz + (nz - 1) / 2.0  # fractional slice index of each detector row
+        # an edge slice fills its voxel up to the volume's face, half a slice beyond its centre:
+        # heights there read it whole (linear interpolation towards a zero slice made a long
+        # object's edge slices come out 20 % bright under SIRT), and only beyond the face is zero
+        inside = (pos >= -0.5) & (pos <= nz - 0.5)
+        pos = np.where(inside, np.clip(pos, 0.0, nz - 1.0), -2.0)
         k0 = np.floor(pos).astype(np.int64)
         w1 = pos - k0
         for k, w in ((k0, 1.0 - w1), (k0 + 1, w1)):

@@ -127,3 +127,29 @@ def test_tv_beats_sirt_and_fbp_on_few_noisy_angles():
     q_sirt = psnr(sirt(op, y, 100).image.numpy(), truth)
     q_fbp = psnr(fbp(geometry, y).numpy(), truth)
     assert q_tv > q_sirt + 1.0 and q_tv > q_fbp + 3.0, (q_tv, q_sirt, q_fbp)
+
+
+@pytest.mark.parametrize(
+    ("rows", "row_spacing", "slices", "slice_size"), [(16, 0.5, 8, 1.0), (8, 1.0, 16, 0.5)]
+)
+def test_sirt_edge_slices_of_an_object_longer_than_the_volume(
+    rows: int, row_spacing: float, slices: int, slice_size: float
+) -> None:
+    """Rows between the edge slice's centre and the volume's face read that slice whole; with
+    interpolation towards zero there, SIRT made the edge slices 1.195 and the next 0.93."""
+    from algorithms.geometry import Parallel3D
+
+    angles = tuple(np.linspace(0.0, np.pi, 40, endpoint=False))
+    grid = VolumeGrid(shape=(slices, 24, 24), voxel_size=(slice_size, 1.0, 1.0))
+    geometry = Parallel3D(
+        angles=angles, volume=grid, det_rows=rows, det_cols=32, det_spacing=(row_spacing, 1.0)
+    )
+    flat = Parallel2D(
+        angles=angles, volume=VolumeGrid(shape=(24, 24), voxel_size=(1.0, 1.0)), det_count=32
+    )
+    sino = line_integrals([Ellipse((0.0, 0.0), (8.0, 8.0))], *ray_bundle(flat))
+    data = torch.as_tensor(np.repeat(sino[:, None, :], rows, axis=1).astype(np.float32))
+    image = sirt(make_projector(geometry), data, 150).image.numpy()
+    yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
+    per_slice = image[:, np.hypot(xx, yy) < 5].mean(axis=1)
+    assert np.ptp(per_slice) < 0.01 and abs(float(per_slice.mean()) - 1.0) < 0.02, per_slice
