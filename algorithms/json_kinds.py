@@ -26,6 +26,13 @@ class NoKindCoercion(BaseModel):
                 check_kind(item, leaf_types(items))
         elif not isinstance(value, list):  # a list member of a union cannot take a scalar
             check_kind(value, leaf_types(annotation, scalars_only=True))
+            words = literal_strings(annotation)
+            if isinstance(value, str) and words and value not in words:
+                kinds = leaf_types(annotation, scalars_only=True) - {str, type(None)}
+                if kinds and kinds <= {int, float}:  # e.g. float | Literal["auto"]: not "1.5"
+                    raise ValueError(
+                        f"a number or one of {sorted(words)} is expected, not {value!r}"
+                    )
         return value
 
 
@@ -40,6 +47,27 @@ def check_kind(value: Any, allowed: set[Any]) -> None:
         raise ValueError(f"a number is expected, not the string {value!r}")
     if kinds == {bool} and not isinstance(value, bool):
         raise ValueError(f"true or false is expected, not {value!r}")
+
+
+def literal_strings(annotation: Any) -> set[str]:
+    """The string values of the Literal members of an annotation, when str itself is not one."""
+    words: set[str] = set()
+    plain_str = False
+    for member in _members(annotation):
+        if typing.get_origin(member) is Literal:
+            words |= {v for v in typing.get_args(member) if isinstance(v, str)}
+        elif member is str:
+            plain_str = True
+    return set() if plain_str else words
+
+
+def _members(annotation: Any) -> list[Any]:
+    origin = typing.get_origin(annotation)
+    if origin in (typing.Union, types.UnionType):
+        return [m for a in typing.get_args(annotation) for m in _members(a)]
+    if origin is typing.Annotated:
+        return _members(typing.get_args(annotation)[0])
+    return [annotation]
 
 
 def list_item_annotation(annotation: Any) -> Any | None:

@@ -272,6 +272,7 @@ def test_a_detector_pixel_wider_than_the_grid_is_refused(change: dict[str, objec
         ({"volume": {"shape": [8, 8], "voxel_size": "1"}}, "volume.voxel_size"),
         ({"angles_deg": [0, "90"]}, "angles_deg"),
         ({"center_offset": False}, "center_offset"),
+        ({"center_offset": "1.5"}, "center_offset"),  # a number, or the word "auto"
     ],
 )
 def test_a_bool_or_string_where_a_number_belongs_is_refused(
@@ -279,7 +280,9 @@ def test_a_bool_or_string_where_a_number_belongs_is_refused(
 ) -> None:
     """pydantic's lax mode read ``true`` as a count of 1 (then a confusing shape error)."""
     spec = {"type": "parallel2d", "angles_deg": [0.0, 90.0], "detector": {"count": 16}} | change
-    with pytest.raises(ValidationError, match="a number is expected") as err:
+    with pytest.raises(
+        ValidationError, match="a number (or one of \\['auto'\\] )?is expected"
+    ) as err:
         parse_geometry(spec)
     assert field in str(err.value)
     parse_geometry(
