@@ -129,9 +129,19 @@ def _check_finite(arr: np.ndarray, name: str) -> None:
 # are not line integrals or were scaled by mistake, and float32 sums of their squares overflow
 # inside the solvers (NaN volumes).
 MAX_LINE_INTEGRAL = 1e9
+# A float32 transmission resolves line integrals down to about 6e-8; far below, the squared norms
+# of the solvers underflow (CGLS returned zeros with "iterations": 0 on data x 1e-25).
+MIN_LINE_INTEGRAL = 1e-10
 
 
-def _check_magnitude(peak: float, name: str) -> None:
+def _check_magnitude(peak: float, name: str, lower: bool = True) -> None:
+    """``peak`` = max |data| within the bounds; ``lower`` False checks only the upper one."""
+    if lower and 0 < peak < MIN_LINE_INTEGRAL:
+        raise DatasetError(
+            f"{name} holds values of at most {peak:.3g}; nonzero line integrals below "
+            f"{MIN_LINE_INTEGRAL:.0e} are beneath any measurable attenuation and underflow float32 "
+            "inside the solvers (zero volumes): rescale the data"
+        )
     if peak > MAX_LINE_INTEGRAL:
         raise DatasetError(
             f"{name} holds values up to {peak:.3g}; line integrals (-ln of a transmission) "
@@ -824,15 +834,17 @@ def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     sino = np.clip(np.asarray(sino, dtype=np.float64), 0.0, None)
     mass = sino.sum(axis=1)
     keep = mass > 1e-9 * max(float(mass.max(initial=0.0)), 1e-300)
-    if keep.sum() < 3:
+    t = geometry.angles_array()[keep]
+    design = np.column_stack([np.ones_like(t), np.cos(t), np.sin(t)])
+    # repeats of one view cannot fix the axis: three distinct directions are needed (a rank-3 fit)
+    if keep.sum() < 3 or np.linalg.matrix_rank(design) < 3:
+        distinct = np.unique(np.round(np.mod(t, 2.0 * np.pi), 9)).size
         raise DatasetError(
-            "cannot estimate the centre of rotation: it needs at least 3 projections with signal, "
-            f"got {int(keep.sum())} of {len(keep)}"
+            "cannot estimate the centre of rotation: it needs projections with signal at 3 or more "
+            f"distinct angles, got {int(keep.sum())} of {len(keep)} at {distinct} angle(s)"
         )
     u = np.arange(sino.shape[1]) - (sino.shape[1] - 1) / 2.0
     com = (sino[keep] @ u) / mass[keep]
-    t = geometry.angles_array()[keep]
-    design = np.column_stack([np.ones_like(t), np.cos(t), np.sin(t)])
     coef, *_ = np.linalg.lstsq(design, com, rcond=None)
     return float(coef[0])
 
@@ -849,6 +861,11 @@ def _estimate_center_offset(
     measured, for fan beams over a full turn, but 2 px off on a 230-degree fan short scan)."""
     from algorithms.preprocessing import estimate_center_offset
 
+    if not float(np.max(data, initial=0.0)) > 0:
+        raise DatasetError(
+            "cannot estimate the centre of rotation: the projections hold no signal (no value "
+            "above 0); give center_offset as a number"
+        )
     columns = data.shape[-1]
     if _covers_full_turn(geometry) and _truncated(data):
         # an offset ("half-acquisition") detector: the object reaches past the short side, so
@@ -1165,6 +1182,7 @@ def inspect_dataset(
                 f"the bound is {_format_bytes(bound)}"
             )
         n = shape[-3]
+        sampled_peak = 0.0
         for k in sorted({0, n // 2, n - 1}):
             frame_no = int(src.frame_index[k]) if src.frame_index is not None else k
             frames = (
@@ -1175,7 +1193,10 @@ def inspect_dataset(
                 raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
             if src.white is None:  # raw counts are turned into line integrals at load
                 peak = max(max_abs(f, picked) for f in frames)
-                _check_magnitude(peak, f"{src.data_name} (projection {k})")
+                sampled_peak = max(sampled_peak, peak)
+                _check_magnitude(peak, f"{src.data_name} (projection {k})", lower=False)
+        if src.white is None:  # one faint projection is fine, faint data are not
+            _check_magnitude(sampled_peak, f"{src.data_name} (sampled projections)")
         _inspect_fields(src)
         out_shape = list(shape)
         if spec.type in ("parallel2d", "fan2d"):

@@ -103,7 +103,7 @@ def tv(
     a_norm, d_norm = op.norm(), grad.norm()
     if not a_norm > 0:
         raise ValueError("the projector is zero: no ray of the geometry crosses the volume grid")
-    c = a_norm / d_norm
+    c = a_norm / d_norm if d_norm > 0 else 1.0  # a 1-pixel grid has no gradient to weigh
     K = BlockOperator([op, _Scaled(grad, c)])  # noqa: N806
     f = BlockFunction([L2Data(data), L21Norm(weight=lam / c)])
     g: ConvexFunction = NonNegative() if nonneg else ZeroFunction()

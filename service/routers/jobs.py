@@ -136,6 +136,8 @@ async def job_events(
         after = int(last_event_id) if last_event_id else 0
     except ValueError:
         raise Problem(400, "Last-Event-ID must be an integer event id") from None
+    if not 0 <= after < 2**63:  # the store's ids are 64-bit integers
+        raise Problem(400, "Last-Event-ID must be an event id between 0 and 2^63 - 1")
 
     async def stream() -> AsyncIterator[bytes]:
         last, idle, delay = after, 0.0, SSE_POLL_S

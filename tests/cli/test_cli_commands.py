@@ -194,6 +194,38 @@ def test_shape3d_on_empty_projections_exits_2(tmp_path: Path, capsys) -> None:
         ["reconstruct", str(path), "-a", "shape3d", "-o", str(tmp_path / "o")], capsys
     )
     assert code == 2 and "no object to fit" in err and len(err.strip().splitlines()) == 1
+    one_row = tmp_path / "row.h5"  # failed inside the fit (exit 1) before
+    write_data_exchange(
+        one_row,
+        np.ones((6, 1, 8), dtype=np.float32),
+        theta,
+        geometry_json={
+            "version": 1,
+            "type": "parallel3d",
+            "angles_deg": list(theta),
+            "detector": {"rows": 1, "cols": 8},
+        },
+    )
+    code, _, err = _run(
+        ["reconstruct", str(one_row), "-a", "shape3d", "-o", str(tmp_path / "p")], capsys
+    )
+    assert code == 2 and "at least 2 x 2 pixels" in err
+
+
+def test_a_seed_beyond_64_bits_is_a_bad_parameter(dataset: Path, tmp_path: Path, capsys) -> None:
+    for algorithm in ("siren", "sart"):
+        argv = [
+            "reconstruct",
+            str(dataset),
+            "-a",
+            algorithm,
+            "-p",
+            f"seed={2**64}",
+            "-o",
+            str(tmp_path),
+        ]
+        code, _, err = _run(argv, capsys)
+        assert code == 2 and "seed" in err, (algorithm, err)
 
 
 def test_help_explains_options_with_examples(capsys) -> None:

@@ -138,6 +138,25 @@ def test_auto_center_offset_is_estimated_and_recorded(tmp_path: Path) -> None:
     )
 
 
+@pytest.mark.parametrize(
+    ("angles", "scale", "reason"),
+    [
+        ([30.0] * 3, 1.0, "at 1 angle"),  # repeats of one view gave a confident 0.4 px
+        ([10.0] * 3 + [100.0] * 3, 1.0, "at 2 angle"),
+        (list(THETA), 0.0, "no signal"),  # all-zero data gave -7.5 px
+    ],
+)
+def test_auto_centre_refuses_views_that_cannot_fix_the_axis(
+    tmp_path: Path, angles: list[float], scale: float, reason: str
+) -> None:
+    geo = default_geometry("parallel2d", size=32, angles=4).with_angles(tuple(np.deg2rad(angles)))
+    sim = simulate("three_materials", SimulationRequest(geometry=geo))
+    auto = geometry_to_json(geo) | {"center_offset": "auto"}
+    write_data_exchange(tmp_path / "c.h5", sim.data * scale, np.asarray(angles), auto)
+    with pytest.raises(DatasetError, match=reason):
+        load_dataset(tmp_path / "c.h5")
+
+
 # ------------------------------------------------------------------ errors, one test each
 def test_error_not_hdf5(tmp_path: Path) -> None:
     (tmp_path / "x.h5").write_text("hello")
@@ -197,6 +216,16 @@ def test_error_data_too_large_to_be_line_integrals(
     inspect_dataset(tmp_path / "b.h5")
     with pytest.raises(DatasetError, match="up to 3e\\+38"):
         load_dataset(tmp_path / "b.h5")
+    faint = _sino(rng) * np.float32(1e-25)  # underflows float32 in the solvers: zero volumes
+    write_data_exchange(tmp_path / "d.h5", faint, THETA)
+    for check in (load_dataset, inspect_dataset):
+        with pytest.raises(DatasetError, match="below 1e-10"):
+            check(tmp_path / "d.h5")
+    one_faint = _sino(rng)
+    one_faint[0] *= np.float32(1e-25)  # one faint (sampled) projection among normal ones is fine
+    write_data_exchange(tmp_path / "e.h5", one_faint, THETA)
+    inspect_dataset(tmp_path / "e.h5")
+    load_dataset(tmp_path / "e.h5")
     counts = (_sino(rng) * 60000).astype(np.uint16)  # raw counts without flats stay allowed
     write_data_exchange(tmp_path / "c.h5", counts, THETA)
     assert load_dataset(tmp_path / "c.h5").data.max() > 1000

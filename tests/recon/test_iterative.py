@@ -153,3 +153,16 @@ def test_sirt_edge_slices_of_an_object_longer_than_the_volume(
     yy, xx = np.meshgrid(grid.y_centers(), grid.x_centers(), indexing="ij")
     per_slice = image[:, np.hypot(xx, yy) < 5].mean(axis=1)
     assert np.ptp(per_slice) < 0.01 and abs(float(per_slice.mean()) - 1.0) < 0.02, per_slice
+
+
+def test_tv_on_a_one_pixel_grid_is_least_squares() -> None:
+    """A 1 x 1 grid has no gradient: TV (and DALM's TV start) divided by its zero norm."""
+    from algorithms.recon.tv import tv
+
+    geometry = Parallel2D(
+        angles=(0.0, 0.8, 1.6), volume=VolumeGrid(shape=(1, 1), voxel_size=(1.0, 1.0)), det_count=1
+    )
+    op = make_projector(geometry)
+    data = op.forward(torch.full((1, 1), 2.0))
+    image = tv(op, data, 0.1, iterations=300).image
+    assert image.shape == (1, 1) and abs(float(image) - 2.0) < 0.05

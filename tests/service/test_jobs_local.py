@@ -226,6 +226,11 @@ def test_sse_events_resume_with_last_event_id(shared: Any) -> None:
     ).text
     resumed_ids = [int(b.split("\n")[0][4:]) for b in resumed.split("\n\n") if b.startswith("id: ")]
     assert resumed_ids == ids[2:]
+    for bad in ("garbage", str(2**63), "-1"):  # 2^63 overflowed SQLite mid-stream
+        r = client.get(f"/v1/jobs/{job['id']}/events", headers={"Last-Event-ID": bad})
+        assert r.status_code == 400 and r.headers["content-type"].startswith(
+            "application/problem+json"
+        ), (bad, r.status_code)
 
 
 def test_sse_on_a_queued_job_that_is_deleted_ends_with_a_deleted_event(shared: Any) -> None:

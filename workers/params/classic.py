@@ -37,7 +37,7 @@ class SARTParams(AlgorithmParams):
     )
     relaxation: Annotated[float, Field(gt=0.0, lt=2.0)] = 1.0
     order: SubsetOrderName = "random"
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
     nonneg: bool = True
 
 

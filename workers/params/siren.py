@@ -58,7 +58,7 @@ class SirenParams(AlgorithmParams):
     supersample: Annotated[int, Field(ge=1, le=8)] = Field(
         1, description="store voxel means of supersample^d points instead of centre values"
     )
-    seed: Annotated[int, Field(ge=0)] = 0
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
 
     def iterations_to_run(self, angles: int | None = None) -> int:
         """The iterations the fit will take, preset included (for the service's limit)."""

@@ -81,6 +81,11 @@ def run(ctx: JobContext, params: Shape3DParams) -> dict[str, Any]:
             f"in a {ds.geometry.type} geometry"
         )
     geometry = ds.geometry
+    if min(ds.data.shape[-2:]) < 2:
+        raise DatasetError(
+            f"shape3d needs projections of at least 2 x 2 pixels (rows x columns), got "
+            f"{ds.data.shape[-2]} x {ds.data.shape[-1]}"
+        )
     if not float(np.max(ds.data, initial=0.0)) > 0:
         raise DatasetError(
             "the projections hold no attenuation (no value above 0): there is no object to fit "
