@@ -836,12 +836,15 @@ def _com_center_offset(data: np.ndarray, geometry: Geometry) -> float:
     keep = mass > 1e-9 * max(float(mass.max(initial=0.0)), 1e-300)
     t = geometry.angles_array()[keep]
     design = np.column_stack([np.ones_like(t), np.cos(t), np.sin(t)])
-    # repeats of one view cannot fix the axis: three distinct directions are needed (a rank-3 fit)
-    if keep.sum() < 3 or np.linalg.matrix_rank(design) < 3:
+    # repeats of one view cannot fix the axis: c must be determined by the fit, i.e. (1, 0, 0)
+    # must lie in the design's row space (3 distinct directions, or two views 180° apart)
+    rank = np.linalg.matrix_rank(design) if len(t) else 0
+    if rank == 0 or np.linalg.matrix_rank(np.vstack([design, [1.0, 0.0, 0.0]])) > rank:
         distinct = np.unique(np.round(np.mod(t, 2.0 * np.pi), 9)).size
         raise DatasetError(
             "cannot estimate the centre of rotation: it needs projections with signal at 3 or more "
-            f"distinct angles, got {int(keep.sum())} of {len(keep)} at {distinct} angle(s)"
+            f"distinct angles, or two 180° apart; got {int(keep.sum())} of {len(keep)} at "
+            f"{distinct} angle(s)"
         )
     u = np.arange(sino.shape[1]) - (sino.shape[1] - 1) / 2.0
     com = (sino[keep] @ u) / mass[keep]
@@ -1116,7 +1119,9 @@ def _load(
         pixel_notes = _transmission_note(data, src.data_name)
     warnings = [*_likely_mistakes(src, raw.dtype, preprocessed, source_of_geometry), *pixel_notes]
     _check_finite(data, src.data_name)
-    _check_magnitude(max_abs(data), src.data_name)
+    # faint data are judged on the whole scan only: a few faint projections (or rows, in a slab)
+    # beside normal ones are fine, and inspection samples only three projections
+    _check_magnitude(max_abs(data), src.data_name, lower=slab is None)
     if spec.type in ("parallel2d", "fan2d"):
         data = data[..., 0, :]  # (…, angles, 1, det) -> (…, angles, det)
     offset_used: float | None = None
@@ -1182,7 +1187,6 @@ def inspect_dataset(
                 f"the bound is {_format_bytes(bound)}"
             )
         n = shape[-3]
-        sampled_peak = 0.0
         for k in sorted({0, n // 2, n - 1}):
             frame_no = int(src.frame_index[k]) if src.frame_index is not None else k
             frames = (
@@ -1193,10 +1197,7 @@ def inspect_dataset(
                 raise DatasetError(f"{src.data_name} contains NaN or Inf values (projection {k})")
             if src.white is None:  # raw counts are turned into line integrals at load
                 peak = max(max_abs(f, picked) for f in frames)
-                sampled_peak = max(sampled_peak, peak)
                 _check_magnitude(peak, f"{src.data_name} (projection {k})", lower=False)
-        if src.white is None:  # one faint projection is fine, faint data are not
-            _check_magnitude(sampled_peak, f"{src.data_name} (sampled projections)")
         _inspect_fields(src)
         out_shape = list(shape)
         if spec.type in ("parallel2d", "fan2d"):

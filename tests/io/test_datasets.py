@@ -122,6 +122,9 @@ def test_rows_slab_reads_only_those_rows(tmp_path: Path, rng: np.random.Generato
     assert ds.geometry.det_rows == 5 and ds.geometry.volume.shape == (5, 16, 16)
     with pytest.raises(DatasetError, match="slab"):
         load_dataset(tmp_path / "v.h5", rows=(10, 30))
+    data[:, :2] *= np.float32(1e-12)  # faint rows of a normal scan: a slab of them still loads
+    write_data_exchange(tmp_path / "f.h5", data, THETA, geometry_to_json(geo))
+    assert load_dataset(tmp_path / "f.h5", rows=(0, 2)).data.max() < 1e-11
 
 
 def test_auto_center_offset_is_estimated_and_recorded(tmp_path: Path) -> None:
@@ -144,15 +147,19 @@ def test_auto_center_offset_is_estimated_and_recorded(tmp_path: Path) -> None:
         ([30.0] * 3, 1.0, "at 1 angle"),  # repeats of one view gave a confident 0.4 px
         ([10.0] * 3 + [100.0] * 3, 1.0, "at 2 angle"),
         (list(THETA), 0.0, "no signal"),  # all-zero data gave -7.5 px
+        ([0.0, 180.0], 1.0, None),  # two opposite views fix the axis exactly
     ],
 )
 def test_auto_centre_refuses_views_that_cannot_fix_the_axis(
-    tmp_path: Path, angles: list[float], scale: float, reason: str
+    tmp_path: Path, angles: list[float], scale: float, reason: str | None
 ) -> None:
     geo = default_geometry("parallel2d", size=32, angles=4).with_angles(tuple(np.deg2rad(angles)))
     sim = simulate("three_materials", SimulationRequest(geometry=geo))
     auto = geometry_to_json(geo) | {"center_offset": "auto"}
     write_data_exchange(tmp_path / "c.h5", sim.data * scale, np.asarray(angles), auto)
+    if reason is None:
+        assert abs(load_dataset(tmp_path / "c.h5").meta["center_offset_used"]) < 0.05
+        return
     with pytest.raises(DatasetError, match=reason):
         load_dataset(tmp_path / "c.h5")
 
@@ -218,12 +225,11 @@ def test_error_data_too_large_to_be_line_integrals(
         load_dataset(tmp_path / "b.h5")
     faint = _sino(rng) * np.float32(1e-25)  # underflows float32 in the solvers: zero volumes
     write_data_exchange(tmp_path / "d.h5", faint, THETA)
-    for check in (load_dataset, inspect_dataset):
-        with pytest.raises(DatasetError, match="below 1e-10"):
-            check(tmp_path / "d.h5")
-    one_faint = _sino(rng)
-    one_faint[0] *= np.float32(1e-25)  # one faint (sampled) projection among normal ones is fine
-    write_data_exchange(tmp_path / "e.h5", one_faint, THETA)
+    with pytest.raises(DatasetError, match="below 1e-10"):
+        load_dataset(tmp_path / "d.h5")
+    some_faint = _sino(rng)
+    some_faint[[0, 6, 11]] *= np.float32(1e-25)  # faint sampled projections beside normal ones
+    write_data_exchange(tmp_path / "e.h5", some_faint, THETA)
     inspect_dataset(tmp_path / "e.h5")
     load_dataset(tmp_path / "e.h5")
     counts = (_sino(rng) * 60000).astype(np.uint16)  # raw counts without flats stay allowed
