@@ -315,6 +315,9 @@ def simulate_labelled_phantom(phantom: Any, request: SimulationRequest) -> Simul
             fitted.rasterize(plane, supersample=request.supersample), grid.shape
         ).copy()
         labels = np.broadcast_to(fitted.label_map(plane), grid.shape).copy()
+    warnings = outside_grid_warnings(fitted.shapes, grid)
+    if fitted.ndim < grid.ndim:
+        warnings += _extrusion_warnings(geo)
     return SimulatedData(
         geometry=geo,
         clean=clean.astype(np.float32),
@@ -326,9 +329,27 @@ def simulate_labelled_phantom(phantom: Any, request: SimulationRequest) -> Simul
         meta={
             "phantom": phantom.name,
             "phantom_radius": in_plane_radius(grid),
-            "warnings": outside_grid_warnings(fitted.shapes, grid),
+            "warnings": warnings,
         },
     )
+
+
+def _extrusion_warnings(geometry: Any) -> list[str]:
+    """A 2D phantom in a 3D geometry is an endless prism along z: rays that leave the grid
+    through its top or bottom (every cone beam; a parallel detector taller than the grid) still
+    cross it, so the data hold parts the truth's slices lack (35 % apart on a default cone)."""
+    half_z = 0.5 * geometry.volume.shape[0] * geometry.volume.voxel_size[0]
+    if geometry.type == "parallel3d":
+        reach = 0.5 * geometry.det_rows * geometry.det_spacing[0]
+        if reach <= half_z * (1 + 1e-6):
+            return []
+        where = f"its detector rows reach z = ±{reach:.4g}"
+    else:
+        where = "its oblique rays leave the grid through its top and bottom"
+    return [
+        f"the 2D phantom is extruded along z without end and {where}, beyond the volume's "
+        f"±{half_z:.4g}: those parts are in the data but not in the truth (use a 3D phantom)"
+    ]
 
 
 def outside_grid_warnings(shapes: Iterable[Any], grid: VolumeGrid) -> list[str]:

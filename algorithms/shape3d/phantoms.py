@@ -9,6 +9,8 @@ projector that reconstructs them.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -158,6 +160,21 @@ def core_shell(subdivisions: int = 5) -> list[MeshPart]:
 CORE_SHELL_ATTENUATIONS = {1: 1.0, 2: 2.5}  # shell (Ag-like), core (Au-like), per normalised unit
 
 
+def _voxel_means(parts: list, mu: np.ndarray, grid: Any, sub: int = 2) -> np.ndarray:
+    """The truth as voxel means of sub^3 samples, like the analytic phantoms' 2 x 2 x 2 (the
+    voxel-centre labels alone were 20 % off a finer truth at the surfaces)."""
+    from algorithms.shape3d.raycast import voxelize
+
+    fine = grid.with_shape(tuple(n * sub for n in grid.shape))
+    labels = np.zeros(fine.shape, dtype=np.uint8)
+    for p in parts:
+        labels[voxelize(p.vertices, p.faces, fine)] = p.inside
+    blocks: list[int] = []
+    for n in grid.shape:
+        blocks += [n, sub]
+    return mu[labels].reshape(blocks).mean(axis=(1, 3, 5), dtype=np.float64).astype(np.float32)
+
+
 def _provider(name, make_parts, attenuations, materials):  # noqa: ANN001, ANN202
     """The simulate() provider of phantom ``name``; ``materials`` names labels 0, 1, ..."""
 
@@ -188,7 +205,7 @@ def _provider(name, make_parts, attenuations, materials):  # noqa: ANN001, ANN20
         return SimulatedData(
             geometry=geo,
             clean=clean.astype(np.float32),
-            volume=mu[labels],
+            volume=_voxel_means(parts, mu, geo.volume),
             labels=labels,
             attenuations=mu,
             materials=tuple(materials),

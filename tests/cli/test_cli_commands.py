@@ -347,3 +347,34 @@ def test_simulate_warns_when_the_phantom_outgrows_a_thin_volume(
         ["simulate", "shepp_logan_3d", "-o", str(tmp_path / "c.h5"), "--size", "16"], capsys
     )
     assert code == 0 and json.loads(out)["warnings"] == []  # a cube holds the whole phantom
+
+
+@pytest.mark.parametrize(
+    ("argv", "warned"),
+    [
+        (["--type", "cone3d", "--size", "12", "--angles", "4"], True),  # data 35 % off the truth
+        (
+            ["--type", "parallel3d", "--size", "12", "--angles", "4"],
+            False,
+        ),  # rows = the grid's height
+    ],
+)
+def test_simulate_warns_when_a_2d_phantom_is_seen_beyond_the_grid_in_z(
+    tmp_path: Path, capsys: pytest.CaptureFixture, argv: list[str], warned: bool
+) -> None:
+    code, out, _ = _run(["simulate", "two_materials", "-o", str(tmp_path / "e.h5"), *argv], capsys)
+    notes = json.loads(out)["warnings"]
+    assert code == 0 and any("extruded along z" in n for n in notes) == warned, notes
+    taller = {  # 8 rows on 4 slices: the outer rows see the endless prism the truth lacks
+        "version": 1,
+        "type": "parallel3d",
+        "angles_deg": [0, 90],
+        "detector": {"rows": 8, "cols": 12},
+        "volume": {"shape": [4, 12, 12], "voxel_size": 1.0},
+    }
+    g = tmp_path / "tall.json"
+    g.write_text(json.dumps(taller))
+    code, out, _ = _run(
+        ["simulate", "two_materials", "-o", str(tmp_path / "t.h5"), "--geometry", str(g)], capsys
+    )
+    assert code == 0 and "rows reach z = ±4" in " ".join(json.loads(out)["warnings"])
